@@ -1,0 +1,213 @@
+"""Environment configuration: plain ``kw_only`` dataclasses, one docstring per field.
+
+Tasks build an :class:`EnvCfg` with a factory function (``tasks/<name>/config.py``); the CLI overrides
+fields; the resolved config is saved next to every run (:func:`to_dict`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+
+@dataclass(kw_only=True)
+class SimCfg:
+    """Physics: SolverMuJoCo (mujoco_warp) with MuJoCo contacts."""
+
+    dt: float = 0.005
+    """Physics step [s]."""
+    substeps: int = 4
+    """Physics steps per control step (control at 1 / (dt * substeps) = 50 Hz)."""
+    iterations: int = 10
+    """Newton-solver iterations of MuJoCo."""
+    ls_iterations: int = 10
+    """Line-search iterations of MuJoCo."""
+    nconmax: int = 100
+    """Contact capacity per world (overflow is detected and resets the world)."""
+    njmax: int = 200
+    """Constraint-row capacity per world."""
+    use_graph: bool = True
+    """Capture the substep loop in a Warp graph (CUDA graph on GPU, Warp CPU graph on CPU)."""
+
+
+@dataclass(kw_only=True)
+class CameraCfg:
+    """Egocentric depth camera rendered by Newton's ray-traced ``SensorCamera``."""
+
+    enabled: bool = True
+    """Render depth; when False the depth group is all max-range (for physics-only benchmarks)."""
+    width: int = 64
+    """Image width [px]."""
+    height: int = 64
+    """Image height [px]."""
+    max_range: float = 3.0
+    """Depth is clipped to this range and divided by it, so observations lie in [0, 1] [m]."""
+    stack: int = 4
+    """Number of most recent frames stacked along the channel axis."""
+    salt_min: int = 3
+    """Minimum number of pixels per frame set to max range (the paper's perturbation)."""
+    salt_max: int = 30
+    """Maximum number of pixels per frame set to max range (inclusive)."""
+
+
+@dataclass(kw_only=True)
+class DomainRandCfg:
+    """Per-env physical randomization sampled at every reset (ranges of the paper)."""
+
+    enabled: bool = True
+    """Sample the ranges below at reset; when False every env uses the nominal values."""
+    kp: tuple[float, float] = (40.0, 90.0)
+    """PD stiffness Kp [N*m/rad]."""
+    kd: tuple[float, float] = (0.4, 0.8)
+    """PD damping Kd [N*m*s/rad]."""
+    inertia_scale: tuple[float, float] = (0.5, 1.5)
+    """Multiplier of every link's rotational inertia."""
+    friction: tuple[float, float] = (0.5, 1.25)
+    """Lateral friction coefficient of the robot's geoms (ground and obstacles use the range's lower end,
+    and MuJoCo combines frictions with max(), so this is the effective foot-ground friction)."""
+    mass_scale: tuple[float, float] = (0.8, 1.2)
+    """Multiplier of every link's mass."""
+    motor_friction: tuple[float, float] = (0.0, 0.05)
+    """Viscous motor friction, added to the drive damping [N*m*s/rad]."""
+    motor_strength: tuple[float, float] = (0.8, 1.2)
+    """Multiplier of the drive gains and of the torque limit."""
+    latency: tuple[float, float] = (0.0, 0.04)
+    """Sensor latency of proprioception and depth, quantized to whole control steps [s]."""
+
+
+@dataclass(kw_only=True)
+class ObstacleCfg:
+    """K static thin cuboids per world, re-laid at every reset (and moved each step if ``speed`` > 0)."""
+
+    num_obstacles: int = 0
+    """Obstacle slots per world (same in every world; unused slots are parked underground)."""
+    x_range: tuple[float, float] = (1.5, 22.0)
+    """Range of obstacle centers along +x, relative to the env origin [m]."""
+    y_range: tuple[float, float] = (-1.5, 1.5)
+    """Range of obstacle centers along y, relative to the env origin [m]."""
+    thickness: tuple[float, float] = (0.03, 0.08)
+    """Full thickness of walls / diameter of poles [m]."""
+    wall_length: tuple[float, float] = (0.3, 1.0)
+    """Full length of walls (poles are thickness x thickness) [m]."""
+    height: tuple[float, float] = (0.4, 1.0)
+    """Full height [m]."""
+    pole_fraction: float = 0.5
+    """Fraction of slots that are poles (square cross-section) instead of walls."""
+    yaw_range: float = 3.14159
+    """Walls get a yaw in [-yaw_range, yaw_range] [rad]."""
+    density: tuple[float, float] = (0.25, 1.0)
+    """Fraction of active slots at the start and at the end of the density curriculum."""
+    density_ramp_iterations: int = 1000
+    """Learning iterations over which density ramps linearly from density[0] to density[1]."""
+    speed: tuple[float, float] = (0.0, 0.0)
+    """Obstacle speed range, per env [m/s]; > 0 makes obstacles move during the episode."""
+    clear_radius: float = 1.0
+    """No obstacle center closer than this to the spawn point [m]."""
+
+
+@dataclass(kw_only=True)
+class TerrainCfg:
+    """Ground: a plane, or one shared heightfield whose tiles give envs different ground."""
+
+    generator: Callable[..., Any] | None = None
+    """``fn(cfg, rng) -> (heights [rows, cols] m, cell size m)`` of ONE tile row-major, or None for a flat plane.
+    Rows of tiles get the difficulty ``row / (num_rows - 1)`` passed as ``difficulty=``."""
+    num_rows: int = 5
+    """Tile rows (difficulty levels)."""
+    num_cols: int = 8
+    """Tile columns (variants of the same difficulty)."""
+    tile_size: float = 8.0
+    """Edge length of one square tile [m]."""
+    cell_size: float = 0.05
+    """Heightfield resolution [m]."""
+    max_height: float = 0.05
+    """Maximum height of the roughest tile [m]."""
+    seed: int = 0
+    """Seed of the terrain generator (terrain is deterministic per seed)."""
+    curriculum: bool = True
+    """Promote envs that walk far to harder rows, demote those that do not (legged_gym's rule)."""
+    init_max_row: int = 0
+    """Highest tile row an env may start on when the curriculum is on."""
+
+
+@dataclass(kw_only=True)
+class RewardTerm:
+    """One weighted reward term: ``weight * func(env, **params)`` per env and control step."""
+
+    func: Callable[..., Any]
+    """``func(env, **params) -> [N]`` tensor."""
+    weight: float
+    """Scale of the term."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``func``."""
+
+
+@dataclass(kw_only=True)
+class TerminationCfg:
+    """Episode ends (falls and unrecoverable collisions terminate; the time limit truncates)."""
+
+    min_base_height: float = 0.14
+    """Fall when the base is lower than this above the ground [m]."""
+    max_tilt: float = 1.0
+    """Fall when the angle between the base z axis and world up exceeds this [rad]."""
+    trunk_contact_force: float = 1.0
+    """Fall when the trunk touches the ground with more than this force [N]."""
+    stuck_steps: int = 50
+    """Unrecoverable collision: obstacle contact for this many consecutive control steps while the base moved
+    less than ``stuck_distance`` meanwhile."""
+    stuck_distance: float = 0.1
+    """Forward progress below which a robot in continuous obstacle contact counts as stuck [m]."""
+    collision_force: float = 1.0
+    """Robot-obstacle contact force that counts as a collision [N]."""
+
+
+@dataclass(kw_only=True)
+class EnvCfg:
+    """Everything that defines a vectorized locomotion environment."""
+
+    task: str = ""
+    """Registry name of the task that built this config."""
+    robot: str = "a1"
+    """Robot name in the ``robots`` package."""
+    num_envs: int = 64
+    """Number of parallel worlds."""
+    device: str | None = None
+    """Warp/torch device ("cuda", "cuda:1", "cpu"); None picks cuda when available."""
+    seed: int = 0
+    """Seed for resets, randomization and noise."""
+    episode_length: int = 999
+    """Control steps before a time-out (50 Hz)."""
+    sim: SimCfg = field(default_factory=SimCfg)
+    """Physics settings."""
+    camera: CameraCfg = field(default_factory=CameraCfg)
+    """Depth camera."""
+    domain_rand: DomainRandCfg = field(default_factory=DomainRandCfg)
+    """Domain randomization."""
+    obstacles: ObstacleCfg = field(default_factory=ObstacleCfg)
+    """Per-world obstacles."""
+    terrain: TerrainCfg = field(default_factory=TerrainCfg)
+    """Ground."""
+    rewards: dict[str, RewardTerm] = field(default_factory=dict)
+    """Reward terms by name (each logged per episode as ``Episode/rew_<name>``)."""
+    terminations: TerminationCfg = field(default_factory=TerminationCfg)
+    """Fall / collision / time-out rules."""
+    steps_per_iteration: int = 24
+    """Control steps per learning iteration (set by the runner; drives the curricula)."""
+    spawn_yaw_range: float = 0.1
+    """Initial yaw in [-range, range] [rad]."""
+    init_joint_noise: float = 0.05
+    """Uniform noise added to the initial joint positions [rad]."""
+
+
+def to_dict(obj: Any) -> Any:
+    """JSON-friendly view of a (nested) config; callables become ``module:qualname`` strings."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): to_dict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(v) for v in obj]
+    if callable(obj):
+        return f"{getattr(obj, '__module__', '?')}:{getattr(obj, '__qualname__', repr(obj))}"
+    return obj

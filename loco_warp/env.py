@@ -1,0 +1,412 @@
+"""``LocoEnv``: the LocoMamba MDP over ``num_envs`` Newton worlds, implementing rsl-rl's ``VecEnv``.
+
+Observation groups (TensorDict, batch ``[N]``):
+
+* ``proprio`` ``[N, 93]`` float32 -- the last 3 control steps, newest first, 31 values each
+  (see :data:`PROPRIO_LAYOUT`)::
+
+      [ quat_xyzw(4) | base_ang_vel_base_frame(3) rad/s | joint_pos - default(12) rad | action(12) ] x 3
+
+* ``depth`` ``[N, 4, 64, 64]`` float32 in [0, 1] -- forward depth / max range of the 4 most recent frames,
+  newest first; no hit and salt-noise pixels read 1.
+
+Actions ``[N, 12]`` in [-1, 1] (the policy squashes with tanh; anything else is clipped) are joint-position
+offsets: ``target = default_pose + action_scale * action``, tracked by the PD drives of SolverMuJoCo.
+Sensor latency (domain randomization) delays the sensed part of ``proprio`` and ``depth`` by a per-env
+whole number of control steps; the action part is never delayed.
+
+Everything in :meth:`step` is batched over envs; the only host synchronisation is one ``any(dones)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+from tensordict import TensorDict
+
+import newton
+from rsl_rl.env import VecEnv
+
+from .config import EnvCfg
+from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
+from .robot import RobotCfg
+from .sim import PARK_Z, Simulation
+
+PROPRIO_FRAME = 31
+"""Values per proprioceptive frame: quat 4 + angular velocity 3 + joint positions 12 + action 12."""
+PROPRIO_HISTORY = 3
+"""Frames in the proprioceptive observation (93 = 3 x 31)."""
+PROPRIO_LAYOUT = {"quat": slice(0, 4), "ang_vel": slice(4, 7), "joint_pos": slice(7, 19), "action": slice(19, 31)}
+"""Slices of one 31-value frame; frame ``i`` (0 = newest) starts at ``31 * i``."""
+
+
+def resolve_device(device: str | None) -> str:
+    """``cuda`` when Warp sees a GPU (or the requested device), else ``cpu``; clear error for a bad name."""
+    if device is None:
+        return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
+    try:
+        d = wp.get_device(device)
+    except Exception:
+        raise ValueError(f"unknown or unavailable device '{device}' (have: cpu"
+                         + "".join(f", cuda:{i}" for i in range(wp.get_cuda_device_count())) + ")") from None
+    return str(d)
+
+
+class LocoEnv(VecEnv):
+    """Vision-driven quadruped locomotion over obstacles/terrain. See the module docstring for the MDP."""
+
+    def __init__(self, cfg: EnvCfg, robot: RobotCfg):
+        if not isinstance(cfg.num_envs, int) or cfg.num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {cfg.num_envs!r}")
+        self.cfg = cfg
+        self.robot = robot
+        self.device = resolve_device(cfg.device)
+        self.num_envs = n = cfg.num_envs
+        self.num_actions = robot.num_joints
+        self.max_episode_length = int(cfg.episode_length)
+        self.control_dt = cfg.sim.dt * cfg.sim.substeps
+        self.gen = torch.Generator(device=self.device)
+        self.gen.manual_seed(cfg.seed)
+
+        self.sim = Simulation(cfg, robot, self.device)
+        self.terrain = self.sim.terrain
+        dev = self.device
+        self.default_joint_pos = torch.tensor(robot.default_joint_pos, device=dev)
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
+        self.common_step_counter = 0
+        self.actions = torch.zeros(n, self.num_actions, device=dev)
+
+        cc = cfg.camera
+        dr = cfg.domain_rand
+        self.max_delay = int(math.ceil(dr.latency[1] / self.control_dt - 1e-6)) if dr.enabled else 0
+        self.delay = torch.zeros(n, dtype=torch.long, device=dev)
+        self.sensor_hist = torch.zeros(n, PROPRIO_HISTORY + self.max_delay, 19, device=dev)
+        self.action_hist = torch.zeros(n, PROPRIO_HISTORY, self.num_actions, device=dev)
+        self.depth_hist = torch.ones(n, cc.stack + self.max_delay, cc.height, cc.width, device=dev)
+
+        # Per-env episode bookkeeping.
+        self.origin = torch.zeros(n, 3, device=dev)
+        self.tile_row = torch.zeros(n, dtype=torch.long, device=dev)
+        self.tile_col = torch.zeros(n, dtype=torch.long, device=dev)
+        self.episode_sums = {name: torch.zeros(n, device=dev) for name in cfg.rewards}
+        self.episode_return = torch.zeros(n, device=dev)
+        self.collisions = torch.zeros(n, device=dev)
+        self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)
+        self.contact_start_x = torch.zeros(n, device=dev)
+        self.nan_resets_total = 0
+        self.obstacle_vel = torch.zeros(n, max(1, self.sim.num_obstacles), 2, device=dev)
+        self.obstacle_active = torch.zeros(n, max(1, self.sim.num_obstacles), dtype=torch.bool, device=dev)
+        self.obstacle_density = cfg.obstacles.density[0]
+
+        # Per-env physics parameters (nominal until the first reset samples them).
+        self.kp = torch.full((n,), robot.stiffness, device=dev)
+        self.kd = torch.full((n,), robot.damping, device=dev)
+        self.motor_friction = torch.zeros(n, device=dev)
+        self.motor_strength = torch.ones(n, device=dev)
+        self.friction = torch.ones(n, device=dev)
+        self.mass_scale = torch.ones(n, self.sim.bodies_per_world, device=dev)
+        self.inertia_scale = torch.ones(n, self.sim.bodies_per_world, device=dev)
+
+        self._fk_mask = wp.from_torch(self.sim.reset_mask[:n], dtype=wp.bool)
+        self.extras: dict = {"log": {}}
+        self._reset_envs(torch.ones(n, dtype=torch.bool, device=dev))
+        self._obs = self._compute_observations()
+
+    # ------------------------------------------------------------------------------------------
+    # VecEnv API
+    def get_observations(self) -> TensorDict:
+        return self._obs
+
+    def step(self, actions: torch.Tensor):
+        if actions.shape != (self.num_envs, self.num_actions):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
+        self.actions = torch.nan_to_num(actions.to(self.device, torch.float32), 0.0).clamp(-1.0, 1.0)
+        self.sim.target_q[:, 7:] = self.default_joint_pos + self.robot.action_scale * self.actions
+        self.sim.step()
+        self.episode_length_buf += 1
+        self.common_step_counter += 1
+        if self.cfg.obstacles.speed[1] > 0.0 and self.sim.num_obstacles > 0:
+            self._move_obstacles()
+
+        terminated, bad = self._check_terminations()
+        truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
+        rewards = self._compute_rewards()
+        rewards = torch.where(bad, torch.zeros_like(rewards), rewards)
+        self.episode_return += rewards
+        dones = terminated | truncated
+
+        self.extras = {"time_outs": truncated, "log": {}}
+        if bool(dones.any()):  # the one host sync per step
+            self._log_episodes(dones, bad)
+            self._reset_envs(dones)
+        self._obs = self._compute_observations()
+        return self._obs, rewards, dones, self.extras
+
+    # ------------------------------------------------------------------------------------------
+    # State helpers (all [N, ...])
+    @property
+    def base_pos(self) -> torch.Tensor:
+        return self.sim.joint_q[:, 0:3]
+
+    @property
+    def base_quat(self) -> torch.Tensor:
+        return self.sim.joint_q[:, 3:7]
+
+    @property
+    def base_lin_vel_world(self) -> torch.Tensor:
+        return self.sim.joint_qd[:, 0:3]
+
+    @property
+    def base_ang_vel(self) -> torch.Tensor:
+        """Base angular velocity in the base frame [rad/s]."""
+        return quat_rotate_inverse(self.base_quat, self.sim.joint_qd[:, 3:6])
+
+    @property
+    def joint_pos(self) -> torch.Tensor:
+        return self.sim.joint_q[:, 7:]
+
+    @property
+    def joint_vel(self) -> torch.Tensor:
+        return self.sim.joint_qd[:, 6:]
+
+    @property
+    def joint_torque(self) -> torch.Tensor:
+        """Drive torques applied in the last physics step [N*m]."""
+        return self.sim.actuator_force
+
+    @property
+    def progress(self) -> torch.Tensor:
+        """Distance walked along +x since the episode start [m]."""
+        return self.base_pos[:, 0] - self.origin[:, 0]
+
+    # ------------------------------------------------------------------------------------------
+    def _check_terminations(self) -> tuple[torch.Tensor, torch.Tensor]:
+        tc = self.cfg.terminations
+        q, qd = self.sim.joint_q, self.sim.joint_qd
+        bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | (self.sim.overflow != 0)
+        bad |= (q[:, :3].abs() > 1e4).any(dim=1) | (qd.abs() > 1e3).any(dim=1)
+        quat = torch.nan_to_num(self.base_quat)
+        up = quat_rotate(quat, torch.tensor([[0.0, 0.0, 1.0]], device=self.device).expand(self.num_envs, 3))
+        tilt = torch.acos(up[:, 2].clamp(-1.0, 1.0))
+        height = self.base_pos[:, 2] - self.terrain.height_at(self.base_pos[:, :2])
+        obstacle_f, ground_f = self.sim.contact_forces()
+        in_contact = obstacle_f > tc.collision_force
+        self.collisions += in_contact.float()
+        self.contact_steps = torch.where(in_contact, self.contact_steps + 1, torch.zeros_like(self.contact_steps))
+        self.contact_start_x = torch.where(self.contact_steps == 1, self.base_pos[:, 0], self.contact_start_x)
+        stuck = (self.contact_steps >= tc.stuck_steps) & (self.base_pos[:, 0] - self.contact_start_x < tc.stuck_distance)
+        fall = (height < tc.min_base_height) | (tilt > tc.max_tilt) | (ground_f > tc.trunk_contact_force)
+        self.term_fall, self.term_stuck = fall & ~bad, stuck & ~bad & ~fall
+        return fall | stuck | bad, bad
+
+    def _compute_rewards(self) -> torch.Tensor:
+        total = torch.zeros(self.num_envs, device=self.device)
+        for name, term in self.cfg.rewards.items():
+            value = term.weight * torch.nan_to_num(term.func(self, **term.params), 0.0, 0.0, 0.0)
+            self.episode_sums[name] += value
+            total += value
+        return total
+
+    def _log_episodes(self, dones: torch.Tensor, bad: torch.Tensor) -> None:
+        d = dones.float()
+        cnt = d.sum().clamp(min=1.0)
+
+        def mean(x):
+            return (torch.nan_to_num(x) * d).sum() / cnt
+
+        log = self.extras["log"]
+        log["return"] = mean(self.episode_return)
+        log["distance"] = mean(self.progress)
+        log["collisions"] = mean(self.collisions)
+        log["length"] = mean(self.episode_length_buf.float())
+        for name, s in self.episode_sums.items():
+            log[f"rew_{name}"] = mean(s)
+        log["term_fall"] = (self.term_fall & dones).float().sum() / cnt
+        log["term_stuck"] = (self.term_stuck & dones).float().sum() / cnt
+        log["nan_resets"] = bad.float().sum()
+        log["obstacle_density"] = torch.tensor(self.obstacle_density)
+        if not self.terrain.flat:
+            log["terrain_level"] = self.tile_row.float().mean()
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def learning_iteration(self) -> int:
+        return self.common_step_counter // max(1, self.cfg.steps_per_iteration)
+
+    def _update_curricula(self, mask: torch.Tensor) -> None:
+        oc = self.cfg.obstacles
+        frac = min(1.0, self.learning_iteration / max(1, oc.density_ramp_iterations))
+        self.obstacle_density = oc.density[0] + (oc.density[1] - oc.density[0]) * frac
+        tc = self.cfg.terrain
+        if self.terrain.flat or not tc.curriculum:
+            return
+        # legged_gym's rule: promote envs that walked more than half a tile, demote those under a quarter.
+        walked = self.progress
+        up = mask & (walked > 0.5 * self.terrain.tile) & (self.episode_length_buf > 0)
+        down = mask & (walked < 0.25 * self.terrain.tile) & (self.episode_length_buf > 0) & ~up
+        row = self.tile_row + up.long() - down.long()
+        self.tile_row = torch.where(mask, row.clamp(0, self.terrain.num_rows - 1), self.tile_row)
+
+    def _reset_envs(self, mask: torch.Tensor) -> None:
+        """Reset the envs in ``mask [N]`` (bool); every other env is left untouched."""
+        n, dev, g = self.num_envs, self.device, self.gen
+        self._update_curricula(mask)
+        if not self.terrain.flat:
+            col = torch.randint(0, self.terrain.num_cols, (n,), device=dev, generator=g)
+            self.tile_col = torch.where(mask, col, self.tile_col)
+            if self.common_step_counter == 0:
+                hi = self.cfg.terrain.init_max_row if self.cfg.terrain.curriculum else self.terrain.num_rows - 1
+                self.tile_row = torch.randint(0, hi + 1, (n,), device=dev, generator=g)
+        xy = self.terrain.tile_origin(self.tile_row, self.tile_col)
+        ground = self.terrain.height_at(xy)
+        origin = torch.cat([xy, ground[:, None]], dim=-1)
+        self.origin = torch.where(mask[:, None], origin, self.origin)
+
+        self.sim.reset_worlds(mask)
+        yaw = (torch.rand(n, device=dev, generator=g) * 2 - 1) * self.cfg.spawn_yaw_range
+        q = self.sim.default_joint_q.clone()
+        q[:, 0:2] = self.origin[:, 0:2]
+        q[:, 2] = self.origin[:, 2] + self.robot.init_base_height
+        q[:, 3:7] = yaw_quat(yaw)
+        q[:, 7:] += (torch.rand(n, self.num_actions, device=dev, generator=g) * 2 - 1) * self.cfg.init_joint_noise
+        m = mask[:, None]
+        self.sim.joint_q[:] = torch.where(m, q, self.sim.joint_q)
+        self.sim.joint_qd[:] = torch.where(m, torch.zeros_like(self.sim.joint_qd), self.sim.joint_qd)
+        self.sim.target_q[:] = torch.where(m, self.sim.default_joint_q, self.sim.target_q)
+        # Bring body poses (camera, BVH) up to date for the reset worlds before the next render.
+        newton.eval_fk(self.sim.model, self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.state_0,
+                       mask=self._fk_mask)
+
+        self._sample_obstacles(mask)
+        self._sample_physics(mask)
+
+        zero = torch.zeros_like(self.episode_return)
+        self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
+        self.episode_return = torch.where(mask, zero, self.episode_return)
+        for name in self.episode_sums:
+            self.episode_sums[name] = torch.where(mask, zero, self.episode_sums[name])
+        self.collisions = torch.where(mask, zero, self.collisions)
+        self.contact_steps = torch.where(mask, torch.zeros_like(self.contact_steps), self.contact_steps)
+        self.actions = torch.where(m, torch.zeros_like(self.actions), self.actions)
+        self.action_hist = torch.where(m[:, :, None], torch.zeros_like(self.action_hist), self.action_hist)
+        self._reset_mask_pending = mask
+
+    def _sample_obstacles(self, mask: torch.Tensor) -> None:
+        k = self.sim.num_obstacles
+        if k == 0:
+            return
+        oc, n, dev, g = self.cfg.obstacles, self.num_envs, self.device, self.gen
+
+        def u(lo_hi, *shape):
+            lo, hi = lo_hi
+            return lo + (hi - lo) * torch.rand(*shape, device=dev, generator=g)
+
+        n_active = round(self.obstacle_density * k)
+        rank = torch.argsort(torch.rand(n, k, device=dev, generator=g), dim=1).argsort(dim=1)
+        active = rank < n_active
+        x = self.origin[:, None, 0] + u(oc.x_range, n, k)
+        y = self.origin[:, None, 1] + u(oc.y_range, n, k)
+        thick = u(oc.thickness, n, k)
+        height = u(oc.height, n, k)
+        is_pole = torch.arange(k, device=dev)[None, :] < round(oc.pole_fraction * k)
+        length = torch.where(is_pole, thick, u(oc.wall_length, n, k))
+        yaw = torch.where(is_pole, torch.zeros_like(thick), u((-oc.yaw_range, oc.yaw_range), n, k))
+        ground = self.terrain.height_at(torch.stack([x, y], -1).view(-1, 2)).view(n, k)
+        z = torch.where(active, ground + 0.5 * height, torch.full_like(height, PARK_Z))
+        half = torch.stack([0.5 * thick, 0.5 * length, 0.5 * height], dim=-1)
+        xform = torch.cat([torch.stack([x, y, z], -1), yaw_quat(yaw.view(-1)).view(n, k, 4)], dim=-1)
+        self.sim.set_obstacles(mask, xform, half)
+        self.obstacle_active = torch.where(mask[:, None], active, self.obstacle_active)
+        if oc.speed[1] > 0.0:
+            speed = u(oc.speed, n, 1)
+            heading = u((-math.pi, math.pi), n, k)
+            vel = torch.stack([torch.cos(heading), torch.sin(heading)], -1) * speed[..., None]
+            self.obstacle_vel = torch.where(mask[:, None, None], vel, self.obstacle_vel)
+        if not self.cfg.domain_rand.enabled:
+            self.sim.notify_shapes()  # otherwise _sample_physics notifies once for both
+
+    def _move_obstacles(self) -> None:
+        """Advance moving obstacles by one control step; they bounce off the borders of the course."""
+        oc = self.cfg.obstacles
+        xform, half = self.sim.obstacle_state()
+        rel = xform[..., :2] - self.origin[:, None, :2] + self.obstacle_vel * self.control_dt
+        lo = torch.tensor([oc.x_range[0], oc.y_range[0]], device=self.device)
+        hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=self.device)
+        out = (rel < lo) | (rel > hi)
+        self.obstacle_vel = torch.where(out, -self.obstacle_vel, self.obstacle_vel)
+        rel = torch.minimum(torch.maximum(rel, lo), hi)
+        xy = rel + self.origin[:, None, :2]
+        ground = self.terrain.height_at(xy.reshape(-1, 2)).view_as(xy[..., 0])
+        z = torch.where(self.obstacle_active, ground + half[..., 2], xform[..., 2])
+        new = torch.cat([xy, z[..., None], xform[..., 3:]], dim=-1)
+        new = torch.where(self.obstacle_active[..., None], new, xform)
+        self.sim.set_obstacles(torch.ones(self.num_envs, dtype=torch.bool, device=self.device), new, half)
+        self.sim.notify_shapes()
+
+    def _sample_physics(self, mask: torch.Tensor) -> None:
+        dr, n, dev, g, r = self.cfg.domain_rand, self.num_envs, self.device, self.gen, self.robot
+        if not dr.enabled:
+            return
+
+        def u(lo_hi, *shape):
+            lo, hi = lo_hi
+            return lo + (hi - lo) * torch.rand(*shape, device=dev, generator=g)
+
+        b = self.sim.bodies_per_world
+        sel = lambda new, old: torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)  # noqa: E731
+        self.kp = sel(u(dr.kp, n), self.kp)
+        self.kd = sel(u(dr.kd, n), self.kd)
+        self.motor_friction = sel(u(dr.motor_friction, n), self.motor_friction)
+        self.motor_strength = sel(u(dr.motor_strength, n), self.motor_strength)
+        self.friction = sel(u(dr.friction, n), self.friction)
+        self.mass_scale = sel(u(dr.mass_scale, n, b), self.mass_scale)
+        self.inertia_scale = sel(u(dr.inertia_scale, n, b), self.inertia_scale)
+        steps = torch.round(u(dr.latency, n) / self.control_dt).long().clamp(0, self.max_delay)
+        self.delay = sel(steps, self.delay)
+        j = self.num_actions
+        s = self.motor_strength[:, None].expand(n, j)
+        self.sim.set_physics_params(
+            mask,
+            kp=self.kp[:, None] * s,
+            kd=self.kd[:, None] * s + self.motor_friction[:, None],
+            effort=r.effort_limit * s,
+            mass_scale=self.mass_scale,
+            inertia_scale=self.inertia_scale,
+            friction=self.friction,
+        )
+
+    # ------------------------------------------------------------------------------------------
+    def _compute_observations(self) -> TensorDict:
+        n, dev = self.num_envs, self.device
+        cc = self.cfg.camera
+        reset = self._reset_mask_pending
+        self._reset_mask_pending = torch.zeros(n, dtype=torch.bool, device=dev)
+
+        sensed = torch.cat([self.base_quat, self.base_ang_vel, self.joint_pos - self.default_joint_pos], dim=-1)
+        sensed = torch.nan_to_num(sensed, 0.0, 0.0, 0.0)
+        hist = torch.cat([sensed[:, None], self.sensor_hist[:, :-1]], dim=1)
+        self.sensor_hist = torch.where(reset[:, None, None], sensed[:, None].expand_as(hist), hist)
+        self.action_hist = torch.cat([self.actions[:, None], self.action_hist[:, :-1]], dim=1)
+
+        depth = self.sim.render_depth() if cc.enabled else self.sim.depth
+        frame = (torch.nan_to_num(depth, cc.max_range).clamp(0.0, cc.max_range) / cc.max_range).clone()
+        # Salt noise: per frame K ~ U{salt_min..salt_max} random pixels read max range.
+        hw = cc.height * cc.width
+        k = torch.randint(cc.salt_min, cc.salt_max + 1, (n, 1), device=dev, generator=self.gen)
+        pix = torch.randint(0, hw, (n, cc.salt_max), device=dev, generator=self.gen)
+        hit = (torch.arange(cc.salt_max, device=dev)[None] < k).float()
+        flat = frame.view(n, hw)
+        flat.scatter_(1, pix, torch.maximum(flat.gather(1, pix), hit))
+        dh = torch.cat([frame[:, None], self.depth_hist[:, :-1]], dim=1)
+        self.depth_hist = torch.where(reset[:, None, None, None], frame[:, None].expand_as(dh), dh)
+
+        ar = torch.arange(n, device=dev)[:, None]
+        sens = self.sensor_hist[ar, self.delay[:, None] + torch.arange(PROPRIO_HISTORY, device=dev)[None]]
+        proprio = torch.cat([sens, self.action_hist], dim=-1).reshape(n, PROPRIO_HISTORY * PROPRIO_FRAME)
+        depth_obs = self.depth_hist[ar, self.delay[:, None] + torch.arange(cc.stack, device=dev)[None]]
+        return TensorDict({"proprio": proprio, "depth": depth_obs}, batch_size=[n], device=dev)
+
+    def close(self) -> None:
+        pass

@@ -1,0 +1,54 @@
+"""Task registry. A task is registered by its own package under ``tasks/``; the library never imports one.
+
+    register_task("thin_obstacle", make_env_cfg=make_env_cfg, make_train_cfg=make_train_cfg)
+
+``make_env_cfg(play: bool) -> EnvCfg`` and ``make_train_cfg() -> TrainCfg`` are factories, so every call
+returns fresh, independently editable configs.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Callable
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    """Registry name (the ``--task`` flag)."""
+    make_env_cfg: Callable[..., object]
+    """``make_env_cfg(play: bool = False) -> EnvCfg``."""
+    make_train_cfg: Callable[[], object]
+    """``make_train_cfg() -> TrainCfg``."""
+    description: str = ""
+    """One line shown by ``--help`` and in errors."""
+
+
+_TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(name: str, *, make_env_cfg, make_train_cfg, description: str = "") -> None:
+    """Register a task; a name can only be registered once."""
+    if name in _TASKS:
+        raise ValueError(f"task '{name}' is already registered")
+    _TASKS[name] = TaskSpec(name, make_env_cfg, make_train_cfg, description)
+
+
+def _discover() -> None:
+    # Importing the top-level ``tasks`` package imports every task folder, which registers itself.
+    importlib.import_module("tasks")
+
+
+def list_tasks() -> list[str]:
+    """Sorted names of all registered tasks."""
+    _discover()
+    return sorted(_TASKS)
+
+
+def get_task(name: str) -> TaskSpec:
+    """Spec of task ``name``; ``KeyError`` with the list of registered tasks otherwise."""
+    _discover()
+    if name not in _TASKS:
+        raise KeyError(f"unknown task '{name}'; registered tasks: {', '.join(sorted(_TASKS))}")
+    return _TASKS[name]

@@ -1,0 +1,376 @@
+"""Simulation core: one Newton model with ``num_envs`` worlds, SolverMuJoCo, depth camera and contact sensing.
+
+Layout of every world (identical, as SolverMuJoCo requires): the robot (B bodies, 19 joint coordinates,
+18 dofs) and K static obstacle boxes. The ground (plane or one shared heightfield) lives in the global
+world -1. All per-world data is exposed as zero-copy torch views shaped ``[N, ...]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import warp as wp
+
+import newton
+from newton.sensors import SensorCamera, SensorContact
+
+from .config import EnvCfg
+from .robot import RobotCfg
+
+PARK_Z = -20.0
+"""Height of parked (inactive) obstacles [m]; far below any terrain, static, so they never interact."""
+
+
+@wp.kernel(enable_backward=False)
+def _camera_transforms_kernel(
+    body_q: wp.array[wp.transform],
+    bodies_per_world: int,
+    base_body: int,
+    mount: wp.transform,
+    out: wp.array[wp.transformf],
+):
+    """World-space camera pose per world: base pose * mount offset."""
+    w = wp.tid()
+    out[w] = wp.transform_multiply(body_q[w * bodies_per_world + base_body], mount)
+
+
+def camera_mount_transform(robot: RobotCfg) -> wp.transform:
+    """Base-frame pose of the camera: looks along base +x (camera -Z), up is base +z, pitched down."""
+    # Columns are the camera axes expressed in the base frame: X_c = -y_b, Y_c = +z_b, Z_c = -x_b.
+    q_align = wp.quat_from_matrix(wp.mat33(0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0))
+    q_pitch = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.radians(robot.camera_pitch_deg))
+    return wp.transform(wp.vec3(*robot.camera_pos), wp.mul(q_pitch, q_align))
+
+
+class Terrain:
+    """A shared heightfield made of ``num_rows x num_cols`` tiles, or a flat plane.
+
+    Attributes:
+        heights: ``[rows_cells, cols_cells]`` float32 torch tensor of ground heights [m] (zeros for a plane),
+            indexed ``heights[iy, ix]`` with x = x0 + ix * cell_size, y = y0 + iy * cell_size.
+    """
+
+    def __init__(self, cfg: EnvCfg, device: str):
+        tc = cfg.terrain
+        self.flat = tc.generator is None
+        self.num_rows, self.num_cols = (1, 1) if self.flat else (tc.num_rows, tc.num_cols)
+        self.tile = tc.tile_size
+        self.cell = tc.cell_size
+        # Tiles are stacked along y (rows = difficulty) and x (cols = variants); x0/y0: lower corner.
+        self.x0 = -1.0
+        self.y0 = -0.5 * self.tile * self.num_rows
+        if self.flat:
+            self.heights_np = np.zeros((2, 2), dtype=np.float32)
+        else:
+            rng = np.random.default_rng(tc.seed)
+            n = int(round(self.tile / self.cell))
+            full = np.zeros((n * self.num_rows + 1, n * self.num_cols + 1), dtype=np.float32)
+            for r in range(self.num_rows):
+                difficulty = r / max(1, self.num_rows - 1)
+                for c in range(self.num_cols):
+                    tile = np.asarray(tc.generator(tc, rng, n=n, difficulty=difficulty), dtype=np.float32)
+                    if tile.shape != (n, n):
+                        raise ValueError(f"terrain generator returned shape {tile.shape}, expected {(n, n)}")
+                    full[r * n : (r + 1) * n, c * n : (c + 1) * n] = tile
+            self.heights_np = full
+        self.heights = torch.as_tensor(self.heights_np, device=device)
+
+    def add_to(self, builder: newton.ModelBuilder, shape_cfg) -> int:
+        if self.flat:
+            return builder.add_ground_plane(cfg=shape_cfg, label="ground")
+        rows, cols = self.heights_np.shape
+        hx = 0.5 * (cols - 1) * self.cell
+        hy = 0.5 * (rows - 1) * self.cell
+        lo, hi = float(self.heights_np.min()), float(self.heights_np.max())
+        hi = max(hi, lo + 1e-3)
+        hf = newton.Heightfield(
+            data=(self.heights_np - lo) / (hi - lo), nrow=rows, ncol=cols, hx=hx, hy=hy, min_z=lo, max_z=hi
+        )
+        center = wp.vec3(self.x0 + hx, self.y0 + hy, 0.0)
+        # A plane well below the heightfield catches anything that leaves the tiles.
+        builder.add_ground_plane(height=lo - 0.5, cfg=shape_cfg, label="ground_below")
+        return builder.add_shape_heightfield(
+            xform=wp.transform(center, wp.quat_identity()), heightfield=hf, cfg=shape_cfg, label="ground"
+        )
+
+    def tile_origin(self, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
+        """Spawn point ``[N, 2]`` (x, y) of tile (row, col): 1 m after the tile's -x edge, centered in y [m]."""
+        x = self.x0 + col.float() * self.tile + 1.0
+        y = self.y0 + (row.float() + 0.5) * self.tile
+        return torch.stack([x, y], dim=-1)
+
+    def height_at(self, xy: torch.Tensor) -> torch.Tensor:
+        """Ground height [m] under points ``[N, 2]`` (nearest cell; 0 off the heightfield)."""
+        if self.flat:
+            return torch.zeros(xy.shape[0], device=xy.device)
+        ix = torch.round((xy[:, 0] - self.x0) / self.cell).long()
+        iy = torch.round((xy[:, 1] - self.y0) / self.cell).long()
+        rows, cols = self.heights.shape
+        inside = (ix >= 0) & (ix < cols) & (iy >= 0) & (iy < rows)
+        h = self.heights[iy.clamp(0, rows - 1), ix.clamp(0, cols - 1)]
+        return torch.where(inside, h, torch.zeros_like(h))
+
+
+class Simulation:
+    """Builds and steps the batched Newton model; owns the camera and the contact sensor.
+
+    Torch views (zero-copy, ``N = num_envs``):
+        joint_q ``[N, 19]`` (base pos, base quat xyzw, 12 joints), joint_qd ``[N, 18]`` (world-frame base
+        linear and angular velocity, 12 joint rates), body_q ``[N, B, 7]``, target_q ``[N, 19]``,
+        depth ``[N, H, W]`` forward depth [m], obstacle_xform ``[N, K, 7]``, obstacle_half ``[N, K, 3]``.
+    """
+
+    def __init__(self, cfg: EnvCfg, robot: RobotCfg, device: str):
+        self.cfg, self.robot, self.device = cfg, robot, device
+        self.num_envs = n = cfg.num_envs
+        self.num_obstacles = k = cfg.obstacles.num_obstacles
+        if cfg.sim.substeps < 1:
+            raise ValueError("sim.substeps must be >= 1")
+        self.terrain = Terrain(cfg, device)
+        ground_mu = cfg.domain_rand.friction[0] if cfg.domain_rand.enabled else 1.0
+
+        # --- template world: robot + K obstacle slots -------------------------------------------
+        tmpl = newton.ModelBuilder()
+        newton.solvers.SolverMuJoCo.register_custom_attributes(tmpl)
+        tmpl.default_joint_cfg.armature = robot.armature
+        tmpl.default_joint_cfg.target_ke = robot.stiffness
+        tmpl.default_joint_cfg.target_kd = robot.damping
+        tmpl.default_joint_cfg.effort_limit = robot.effort_limit
+        tmpl.default_shape_cfg.mu = 1.0
+        tmpl.add_mjcf(robot.mjcf_path, floating=None, enable_self_collisions=False)
+        self.bodies_per_world = tmpl.body_count
+        self.robot_shapes_per_world = tmpl.shape_count
+        labels = [lbl.rsplit("/", 1)[-1] for lbl in tmpl.joint_label]
+        try:
+            act_joints = [labels.index(j) for j in robot.joint_names]
+        except ValueError as e:
+            raise ValueError(f"robot '{robot.name}': joint missing from {robot.mjcf_path}: {e}") from None
+        q_start, qd_start = tmpl.joint_q_start, tmpl.joint_qd_start
+        self.q_idx = [q_start[j] for j in act_joints]
+        self.qd_idx = [qd_start[j] for j in act_joints]
+        if self.q_idx != list(range(7, 7 + robot.num_joints)):
+            raise ValueError("robot MJCF must have the free root joint first and the actuated joints in policy order")
+        tmpl.joint_q[2] = robot.init_base_height
+        for qi, val in zip(self.q_idx, robot.default_joint_pos, strict=True):
+            tmpl.joint_q[qi] = val
+        for di in self.qd_idx:
+            tmpl.joint_target_mode[di] = int(newton.JointTargetMode.POSITION)
+            tmpl.joint_target_ke[di] = robot.stiffness
+            tmpl.joint_target_kd[di] = robot.damping
+            tmpl.joint_effort_limit[di] = robot.effort_limit
+        body_labels = [lbl.rsplit("/", 1)[-1] for lbl in tmpl.body_label]
+        self.base_body = body_labels.index(robot.base_body)
+        obstacle_cfg = newton.ModelBuilder.ShapeConfig(mu=ground_mu)
+        for i in range(k):
+            tmpl.add_shape_box(
+                -1,
+                xform=wp.transform(wp.vec3(0.0, 0.0, PARK_Z - i), wp.quat_identity()),
+                hx=0.02, hy=0.5, hz=0.5, cfg=obstacle_cfg, label=f"obstacle_{i}",
+            )
+        self.shapes_per_world = tmpl.shape_count
+
+        # --- replicate + shared ground ----------------------------------------------------------
+        builder = newton.ModelBuilder()
+        newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+        builder.replicate(tmpl, n)
+        self.ground_shape = self.terrain.add_to(builder, newton.ModelBuilder.ShapeConfig(mu=ground_mu))
+        self.model = model = builder.finalize(device=device)
+
+        shape_world = model.shape_world.numpy()
+        per_world = np.arange(self.shapes_per_world)
+        self.robot_shape_idx = torch.as_tensor(
+            np.arange(n)[:, None] * self.shapes_per_world + per_world[None, : self.robot_shapes_per_world],
+            device=device,
+        )
+        obst = np.arange(n)[:, None] * self.shapes_per_world + per_world[None, self.robot_shapes_per_world :]
+        assert (shape_world[obst] == np.arange(n)[:, None]).all(), "unexpected shape layout after replicate"
+        self.obstacle_shape_idx = torch.as_tensor(obst, device=device, dtype=torch.long)
+
+        # --- solver, contacts, observables ------------------------------------------------------
+        sc = cfg.sim
+        self.solver = newton.solvers.SolverMuJoCo(
+            model, solver="newton", integrator="implicitfast", cone="pyramidal",
+            iterations=sc.iterations, ls_iterations=sc.ls_iterations, nconmax=sc.nconmax, njmax=sc.njmax,
+        )
+        self.solver.mjw_model.opt.warn_overflow = 0  # overflow is read from the OVERFLOW observable
+        self.contact_sensor = SensorContact(
+            model,
+            sensing_bodies="*",
+            counterpart_shapes=["obstacle_*", "ground"],
+            measure_total=False,
+            request_contact_attributes=False,
+        )
+        self.pipeline = newton.CollisionPipeline(
+            model, rigid_contact_max=self.solver.get_max_contact_count(), soft_contact_max=0
+        )
+        self.contacts = self.pipeline.contacts()
+        kinds = set(self.contact_sensor.solver_observable_kinds) | {self.solver.ObservableKind.OVERFLOW}
+        self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
+        cp = self.contact_sensor.counterpart_indices
+        ncol = self.contact_sensor.force_matrix.shape[1]
+        is_obst = np.zeros((len(cp), ncol), dtype=bool)
+        is_ground = np.zeros((len(cp), ncol), dtype=bool)
+        obst_set = set(obst.ravel().tolist())
+        for r, cols in enumerate(cp):
+            for c, s in enumerate(cols):
+                is_obst[r, c] = s in obst_set
+                is_ground[r, c] = s == self.ground_shape
+        b = self.bodies_per_world
+        self._is_obstacle_col = torch.as_tensor(is_obst.reshape(n, b, ncol), device=device)
+        self._is_ground_col = torch.as_tensor(is_ground.reshape(n, b, ncol), device=device)
+
+        # --- state and torch views --------------------------------------------------------------
+        self.state_0, self.state_1 = model.state(), model.state()
+        self.control = model.control()
+        self.joint_q = wp.to_torch(self.state_0.joint_q).view(n, -1)
+        self.joint_qd = wp.to_torch(self.state_0.joint_qd).view(n, -1)
+        self.body_q = wp.to_torch(self.state_0.body_q).view(n, b, 7)
+        self.target_q = wp.to_torch(self.control.joint_target_q).view(n, -1)
+        self.target_q[:] = self.joint_q
+        self.default_joint_q = self.joint_q.clone()
+        self.actuator_force = wp.to_torch(self.solver.mjw_data.actuator_force).view(n, -1)
+        self.overflow = wp.to_torch(self.observables.overflow).view(n)
+        self.force_matrix = wp.to_torch(self.contact_sensor.force_matrix).view(n, b, ncol, 3)
+        shape_xf = wp.to_torch(model.shape_transform).view(-1, 7)
+        shape_scale = wp.to_torch(model.shape_scale).view(-1, 3)
+        self._shape_xf, self._shape_scale = shape_xf, shape_scale
+        self.reset_mask = torch.zeros(n + 1, dtype=torch.bool, device=device)
+        self._reset_mask_wp = wp.from_torch(self.reset_mask, dtype=wp.bool)
+
+        # DR targets: per-dof gains/limits and per-body inertial properties, as [N, ...] views.
+        self.dof_ke = wp.to_torch(model.joint_target_ke).view(n, -1)[:, self.qd_idx]
+        self._dof_ke_full = wp.to_torch(model.joint_target_ke).view(n, -1)
+        self._dof_kd_full = wp.to_torch(model.joint_target_kd).view(n, -1)
+        self._effort_full = wp.to_torch(model.joint_effort_limit).view(n, -1)
+        self._body_mass = wp.to_torch(model.body_mass).view(n, b)
+        self._body_inertia = wp.to_torch(model.body_inertia).view(n, b, 3, 3)
+        self._shape_mu = wp.to_torch(model.shape_material_mu)
+        self.nominal_mass = self._body_mass.clone()
+        self.nominal_inertia = self._body_inertia.clone()
+
+        # --- depth camera -----------------------------------------------------------------------
+        cc = cfg.camera
+        self.camera = None
+        if cc.enabled:
+            self.camera = SensorCamera(model, load_textures=False)
+            self.camera_rays = SensorCamera.compute_camera_rays_pinhole(
+                cc.width, cc.height, camera_fov=math.radians(robot.camera_vfov_deg), device=device
+            )
+            self._depth_wp = self.camera.allocate_image_depth_forward(n, cc.width, cc.height)
+            self._clear = SensorCamera.ClearData(clear_depth=cc.max_range)
+            self._cam_xf = wp.empty(n, dtype=wp.transformf, device=device)
+            self.depth = wp.to_torch(self._depth_wp)
+        else:
+            self.depth = torch.full((n, cc.height, cc.width), cc.max_range, device=device)
+        self.camera_mount = camera_mount_transform(robot)
+
+        self.graph = None
+        self._step_physics()  # first call JIT-compiles kernels; capture afterwards
+        self.joint_q[:] = self.default_joint_q
+        self.joint_qd.zero_()
+        if sc.use_graph and (wp.get_device(device).is_cuda or wp.get_device(device).is_cpu):
+            with wp.ScopedCapture(device=device) as capture:
+                self._step_physics()
+            self.graph = capture.graph
+
+    # ------------------------------------------------------------------------------------------
+    def _step_physics(self) -> None:
+        s0, s1 = self.state_0, self.state_1
+        for _ in range(self.cfg.sim.substeps):
+            self.solver.step(s0, s1, self.control, self.contacts, self.cfg.sim.dt, observables=self.observables)
+            s0, s1 = s1, s0
+        if self.cfg.sim.substeps % 2 == 1:  # keep the result in state_0, where the torch views point
+            self.state_0.assign(self.state_1)
+
+    def step(self) -> None:
+        """Advance one control step (``substeps`` physics steps) and refresh contact forces."""
+        if self.graph is not None:
+            wp.capture_launch(self.graph)
+        else:
+            self._step_physics()
+        self.contact_sensor.update(None, self.contacts, observables=self.observables)
+
+    def render_depth(self) -> torch.Tensor:
+        """Render forward depth ``[N, H, W]`` [m] (no hit = max range) from the current base poses."""
+        if self.camera is None:
+            return self.depth
+        wp.launch(
+            _camera_transforms_kernel, dim=self.num_envs,
+            inputs=[self.state_0.body_q, self.bodies_per_world, self.base_body, self.camera_mount, self._cam_xf],
+            device=self.device,
+        )
+        self.model.bvh_refit_shapes(self.state_0)
+        self.camera.update(
+            self.state_0, self._cam_xf, self.camera_rays, forward_depth_image=self._depth_wp, clear_data=self._clear
+        )
+        return self.depth
+
+    def contact_forces(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(robot-obstacle force magnitude ``[N]``, base-ground force magnitude ``[N]``) [N]."""
+        f = torch.linalg.vector_norm(self.force_matrix, dim=-1)  # [N, B, C]
+        obstacle = (f * self._is_obstacle_col).sum(dim=(1, 2))
+        ground = (f[:, self.base_body] * self._is_ground_col[:, self.base_body]).sum(dim=-1)
+        return obstacle, ground
+
+    # ------------------------------------------------------------------------------------------
+    def reset_worlds(self, mask: torch.Tensor) -> None:
+        """Clear MuJoCo's per-world buffers (warm start, applied forces) of the worlds in ``mask [N]``.
+
+        The caller writes the new joint state into :attr:`joint_q` / :attr:`joint_qd` afterwards;
+        SolverMuJoCo syncs qpos/qvel from the state at the start of the next step.
+        """
+        self.reset_mask[:-1] = mask
+        self.solver.reset(self.state_0, world_mask=self._reset_mask_wp, flags=0)
+
+    def set_obstacles(self, mask: torch.Tensor, xform: torch.Tensor, half_extents: torch.Tensor) -> None:
+        """Write obstacle poses ``[N, K, 7]`` and box half extents ``[N, K, 3]`` [m] for the worlds in ``mask``.
+
+        Call :meth:`notify_shapes` once afterwards.
+        """
+        if self.num_obstacles == 0:
+            return
+        idx = self.obstacle_shape_idx
+        m = mask[:, None, None]
+        self._shape_xf[idx] = torch.where(m, xform, self._shape_xf[idx])
+        self._shape_scale[idx] = torch.where(m, half_extents, self._shape_scale[idx])
+
+    def obstacle_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current obstacle poses ``[N, K, 7]`` and half extents ``[N, K, 3]``."""
+        idx = self.obstacle_shape_idx
+        return self._shape_xf[idx], self._shape_scale[idx]
+
+    def notify_shapes(self) -> None:
+        self.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
+
+    def set_physics_params(
+        self,
+        mask: torch.Tensor,
+        *,
+        kp: torch.Tensor,
+        kd: torch.Tensor,
+        effort: torch.Tensor,
+        mass_scale: torch.Tensor,
+        inertia_scale: torch.Tensor,
+        friction: torch.Tensor,
+    ) -> None:
+        """Write per-env drive gains ``[N, 12]``, torque limits ``[N, 12]``, link mass/inertia scales ``[N, B]``
+        and robot-geom friction ``[N]`` for the worlds in ``mask``, then notify the solver once."""
+        m = mask[:, None]
+        d = self.qd_idx
+        self._dof_ke_full[:, d] = torch.where(m, kp, self._dof_ke_full[:, d])
+        self._dof_kd_full[:, d] = torch.where(m, kd, self._dof_kd_full[:, d])
+        self._effort_full[:, d] = torch.where(m, effort, self._effort_full[:, d])
+        self._body_mass[:] = torch.where(m, self.nominal_mass * mass_scale, self._body_mass)
+        self._body_inertia[:] = torch.where(
+            m[..., None, None], self.nominal_inertia * inertia_scale[..., None, None], self._body_inertia
+        )
+        rs = self.robot_shape_idx
+        self._shape_mu[rs] = torch.where(m, friction[:, None].expand_as(rs).to(self._shape_mu.dtype), self._shape_mu[rs])
+        flags = (
+            newton.ModelFlags.BODY_INERTIAL_PROPERTIES
+            | newton.ModelFlags.SHAPE_PROPERTIES
+            | newton.ModelFlags.JOINT_DOF_FORCE_PROPERTIES
+        )
+        self.solver.notify_model_changed(flags)

@@ -1,0 +1,95 @@
+"""PPO / runner configuration (dataclasses) and its translation into rsl-rl's ``train_cfg`` dict."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(kw_only=True)
+class PPOCfg:
+    """PPO hyper-parameters (the paper's where it gives them)."""
+
+    gamma: float = 0.99
+    """Discount factor."""
+    lam: float = 0.95
+    """GAE lambda."""
+    clip_param: float = 0.2
+    """PPO ratio clip."""
+    entropy_coef: float = 0.005
+    """Entropy bonus."""
+    learning_rate: float = 2e-4
+    """Adam learning rate."""
+    num_learning_epochs: int = 3
+    """Passes over the rollout per iteration."""
+    mini_batch_size: int = 1024
+    """Target samples per mini-batch; ``num_mini_batches = max(1, num_envs * steps // mini_batch_size)``."""
+    value_loss_coef: float = 1.0
+    """Value loss weight."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip."""
+    schedule: str = "fixed"
+    """Learning-rate schedule: "fixed" or "adaptive" (KL-based)."""
+    desired_kl: float = 0.01
+    """Target KL of the adaptive schedule."""
+    use_clipped_value_loss: bool = True
+    """Clip the value update like the policy update."""
+    normalize_advantage_per_mini_batch: bool = False
+    """Normalize advantages per mini-batch instead of over the whole rollout (always normalized)."""
+
+
+@dataclass(kw_only=True)
+class TrainCfg:
+    """Runner settings; ``policy`` picks a model from :data:`loco_warp.models.POLICIES`."""
+
+    policy: str = "mamba"
+    """Actor-critic architecture (``--policy``)."""
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Overrides of the model's constructor arguments (sizes, token count...)."""
+    num_steps_per_env: int = 24
+    """Rollout length per env per iteration."""
+    max_iterations: int = 1500
+    """Learning iterations."""
+    save_interval: int = 50
+    """Checkpoint every this many iterations (and at the end)."""
+    init_at_random_ep_len: bool = True
+    """Start with random episode lengths so time-outs are spread out."""
+    logger: str = "tensorboard"
+    """rsl-rl log writer."""
+    ppo: PPOCfg = field(default_factory=PPOCfg)
+    """PPO hyper-parameters."""
+
+
+def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
+    """Build the dict ``OnPolicyRunner`` expects."""
+    from .models import model_cfgs  # local import: models pull in torch modules only when training
+
+    p = cfg.ppo
+    samples = num_envs * cfg.num_steps_per_env
+    actor, critic = model_cfgs(cfg.policy, **cfg.policy_kwargs)
+    return {
+        "num_steps_per_env": cfg.num_steps_per_env,
+        "save_interval": cfg.save_interval,
+        "run_name": run_name,
+        "logger": cfg.logger,
+        "check_for_nan": True,
+        "obs_groups": {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]},
+        "algorithm": {
+            "class_name": "PPO",
+            "gamma": p.gamma,
+            "lam": p.lam,
+            "clip_param": p.clip_param,
+            "entropy_coef": p.entropy_coef,
+            "learning_rate": p.learning_rate,
+            "num_learning_epochs": p.num_learning_epochs,
+            "num_mini_batches": max(1, samples // p.mini_batch_size),
+            "value_loss_coef": p.value_loss_coef,
+            "max_grad_norm": p.max_grad_norm,
+            "schedule": p.schedule,
+            "desired_kl": p.desired_kl,
+            "use_clipped_value_loss": p.use_clipped_value_loss,
+            "normalize_advantage_per_mini_batch": p.normalize_advantage_per_mini_batch,
+        },
+        "actor": actor,
+        "critic": critic,
+    }
