@@ -227,6 +227,12 @@ class LocoEnv(VecEnv):
         log["term_stuck"] = (self.term_stuck & dones).float().sum() / cnt
         log["nan_resets"] = bad.float().sum()
         log["obstacle_density"] = torch.tensor(self.obstacle_density)
+        # Per-episode values of the envs that just finished (play.py aggregates these).
+        self.extras["episodes"] = {
+            "return": self.episode_return[dones],
+            "distance": self.progress[dones],
+            "collisions": self.collisions[dones],
+        }
         if not self.terrain.flat:
             log["terrain_level"] = self.tile_row.float().mean()
 

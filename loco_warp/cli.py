@@ -1,0 +1,191 @@
+"""Shared command-line plumbing of the scripts: flags, config overrides, run folders, checkpoints, errors.
+
+Every user error raises :class:`UserError`; :func:`run_main` prints it as one line and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import glob
+import json
+import os
+import re
+import sys
+import time
+from typing import Any, Callable
+
+
+class UserError(Exception):
+    """Bad input from the user: printed as one line, exit code 2."""
+
+
+def run_main(main: Callable[[], Any]) -> None:
+    try:
+        main()
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{text}'") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse's default prints usage first)
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def make_parser(description: str) -> argparse.ArgumentParser:
+    p = _Parser(description=description)
+    p.add_argument("--task", default="thin_obstacle", help="registered task name")
+    p.add_argument("--num_envs", type=positive_int, default=None, help="number of parallel envs")
+    p.add_argument("--seed", type=int, default=None, help="random seed")
+    p.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda if available)")
+    p.add_argument(
+        "--set", nargs="*", default=[], metavar="PATH=VALUE",
+        help="override any config field, e.g. env.obstacles.num_obstacles=16 train.ppo.learning_rate=1e-4",
+    )
+    return p
+
+
+def get_task_or_fail(name: str):
+    from loco_warp.registry import get_task
+
+    try:
+        return get_task(name)
+    except KeyError as e:
+        raise UserError(e.args[0]) from None
+
+
+def apply_override(root: dict[str, Any], assignment: str) -> None:
+    """Set ``env.a.b=value`` / ``train.a=value`` on the config objects in ``root`` (values parsed as Python)."""
+    if "=" not in assignment:
+        raise UserError(f"override '{assignment}' is not of the form path=value")
+    path, text = assignment.split("=", 1)
+    parts = path.split(".")
+    if parts[0] not in root or len(parts) < 2:
+        raise UserError(f"override path '{path}' must start with one of: {', '.join(root)}")
+    obj = root[parts[0]]
+    for name in parts[1:-1]:
+        obj = obj[name] if isinstance(obj, dict) else getattr(obj, name, None)
+        if obj is None:
+            raise UserError(f"unknown config field '{path}'")
+    leaf = parts[-1]
+    if isinstance(obj, dict):
+        current = obj.get(leaf)
+    elif dataclasses.is_dataclass(obj) and leaf in {f.name for f in dataclasses.fields(obj)}:
+        current = getattr(obj, leaf)
+    else:
+        raise UserError(f"unknown config field '{path}'")
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        value = text
+    if isinstance(current, bool) and not isinstance(value, bool):
+        raise UserError(f"'{path}' expects True or False, got '{text}'")
+    if isinstance(current, (int, float)) and not isinstance(current, bool) and not isinstance(value, (int, float)):
+        raise UserError(f"'{path}' expects a number, got '{text}'")
+    if isinstance(current, tuple) and isinstance(value, list):
+        value = tuple(value)
+    if isinstance(obj, dict):
+        obj[leaf] = value
+    else:
+        setattr(obj, leaf, value)
+
+
+def new_run_dir(log_root: str | None, task: str, run_name: str | None, explicit: str | None) -> str:
+    """A fresh run folder; never reuses one that already holds checkpoints."""
+    if explicit:
+        if os.path.isdir(explicit) and glob.glob(os.path.join(explicit, "model_*.pt")):
+            raise UserError(f"log dir '{explicit}' already holds checkpoints; pick another --log_dir")
+        os.makedirs(explicit, exist_ok=True)
+        return explicit
+    stamp = time.strftime("%Y-%m-%d_%H-%M-%S")
+    name = stamp + (f"_{run_name}" if run_name else "")
+    path = os.path.join(log_root or "logs", task, name)
+    i = 1
+    while os.path.exists(path):
+        path = os.path.join(log_root or "logs", task, f"{name}_{i}")
+        i += 1
+    os.makedirs(path)
+    return path
+
+
+def _iteration(path: str) -> int:
+    m = re.search(r"model_(\d+)\.pt$", path)
+    return int(m.group(1)) if m else -1
+
+
+def latest_checkpoint(log_root: str, task: str) -> str:
+    """Newest ``model_<it>.pt`` of the newest run of ``task`` under ``log_root``."""
+    runs = sorted(d for d in glob.glob(os.path.join(log_root, task, "*")) if os.path.isdir(d))
+    for run in reversed(runs):
+        ckpts = glob.glob(os.path.join(run, "model_*.pt"))
+        if ckpts:
+            return max(ckpts, key=_iteration)
+    raise UserError(f"no checkpoint found under {os.path.join(log_root, task)}; train first or pass --checkpoint")
+
+
+def resolve_checkpoint(path: str) -> str:
+    """A checkpoint file, or the newest checkpoint inside a run folder."""
+    if os.path.isdir(path):
+        ckpts = glob.glob(os.path.join(path, "model_*.pt"))
+        if not ckpts:
+            raise UserError(f"no model_*.pt checkpoint in '{path}'")
+        return max(ckpts, key=_iteration)
+    if not os.path.isfile(path):
+        raise UserError(f"checkpoint '{path}' does not exist")
+    return path
+
+
+def load_checkpoint(path: str) -> dict:
+    """Load a checkpoint dict, with a clear error when the file is not one of ours."""
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated / not a torch file
+        raise UserError(f"checkpoint '{path}' is corrupt or not a torch file ({type(e).__name__})") from None
+    if not isinstance(ckpt, dict) or "actor_state_dict" not in ckpt or "critic_state_dict" not in ckpt:
+        raise UserError(f"checkpoint '{path}' has no actor_state_dict/critic_state_dict (not an rsl-rl checkpoint)")
+    return ckpt
+
+
+def run_config_of(checkpoint: str) -> dict | None:
+    """The ``config.json`` saved beside a checkpoint, if any."""
+    cfg_path = os.path.join(os.path.dirname(os.path.abspath(checkpoint)), "config.json")
+    if os.path.isfile(cfg_path):
+        with open(cfg_path) as f:
+            return json.load(f)
+    return None
+
+
+def check_state_dict(path: str, name: str, saved: dict, model) -> None:
+    """Raise a UserError naming the first mismatching parameters between ``saved`` and ``model``."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in saved]
+    extra = [k for k in saved if k not in own]
+    shape = [f"{k}: {tuple(saved[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
+             if k in saved and tuple(saved[k].shape) != tuple(v.shape)]
+    if missing or extra or shape:
+        what = []
+        if missing:
+            what.append(f"missing {', '.join(missing[:3])}{'...' if len(missing) > 3 else ''}")
+        if extra:
+            what.append(f"unexpected {', '.join(extra[:3])}{'...' if len(extra) > 3 else ''}")
+        if shape:
+            what.append(f"shape {'; '.join(shape[:2])}")
+        raise UserError(f"checkpoint '{path}' is incompatible with this {name} ({' | '.join(what)})")

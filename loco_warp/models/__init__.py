@@ -1,0 +1,42 @@
+"""Policies for rsl-rl, selectable by ``--policy``; registered as ``class_name="loco_warp.models:TokenModel"``.
+
+=====================  ==========================================================================
+``mamba`` (default)    LocoMamba: proprio + depth tokens, 2 Mamba layers, state carried across steps
+``transformer``        Transformer Proprio-Vision: self-attention over the same tokens
+``concat``             same encoders, [proprio feature ; projected mean depth feature], no fusion
+``proprio_mlp``        93-D proprioception only
+``mamba_vision``       depth tokens only, Mamba
+``transformer_vision`` depth tokens only, self-attention
+=====================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+from .actor_critic import DepthTokenizer, TokenModel
+from .distributions import TanhGaussianDistribution
+
+POLICIES: dict[str, dict] = {
+    "mamba": {"backbone": "mamba"},
+    "transformer": {"backbone": "transformer"},
+    "concat": {"backbone": "concat"},
+    "proprio_mlp": {"backbone": "concat", "use_depth": False},
+    "mamba_vision": {"backbone": "mamba", "use_proprio": False},
+    "transformer_vision": {"backbone": "transformer", "use_proprio": False},
+}
+"""Constructor arguments of :class:`TokenModel` per ``--policy`` name."""
+
+_CLASS = "loco_warp.models:TokenModel"
+_DIST = {"class_name": "loco_warp.models:TanhGaussianDistribution", "init_std": 1.0}
+
+
+def model_cfgs(policy: str, **overrides) -> tuple[dict, dict]:
+    """rsl-rl ``actor`` and ``critic`` config dicts for ``policy`` (critic: same structure, scalar value)."""
+    if policy not in POLICIES:
+        raise KeyError(f"unknown policy '{policy}'; available: {', '.join(POLICIES)}")
+    base = {"class_name": _CLASS, **POLICIES[policy], **overrides}
+    actor = {**base, "distribution_cfg": dict(_DIST)}
+    critic = dict(base)
+    return actor, critic
+
+
+__all__ = ["POLICIES", "DepthTokenizer", "TanhGaussianDistribution", "TokenModel", "model_cfgs"]

@@ -1,0 +1,288 @@
+"""Proprio-vision token models (LocoMamba and the paper's baselines) as rsl-rl models.
+
+One class, :class:`TokenModel`, covers every ``--policy``: it builds tokens from the ``proprio [N, 93]`` and
+``depth [N, 4, 64, 64]`` groups, fuses them with a backbone, pools and maps to the output (actor: a
+tanh-squashed Gaussian over actions; critic: a value)::
+
+    prop token  = MLP(93 -> 256 -> 256) -> d                       [N, 1, d]
+    vis tokens  = CNN patchify(4x64x64) -> (H/P)(W/P) tokens -> d  [N, T_v, d]
+    U_t         = LN([prop; vis] + spatial-position emb + modality emb)
+    backbone    = mamba: 2 Mamba layers scanning the 1+T_v tokens from the state left by step t-1
+                  transformer: self-attention encoder over the same tokens (no memory across steps)
+                  concat: no fusion, [prop feature ; projected mean vision feature]
+    pool        = [prop-token output ; mean of vision-token outputs] -> MLP(256, 256) -> out
+
+The Mamba variant is recurrent (``is_recurrent = True``): its state is ``(ssm [L, N, E*16], conv [L, N, E*3])``,
+carried across control steps, zeroed at episode starts, and never modified in place.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn as nn
+from tensordict import TensorDict
+
+from rsl_rl.utils import resolve_class, unpad_trajectories
+
+from .mamba import MambaBackbone
+
+
+def _mlp(sizes, act=nn.ReLU, last_act=True) -> nn.Sequential:
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(act())
+    return nn.Sequential(*layers)
+
+
+class DepthTokenizer(nn.Module):
+    """Compact CNN that turns a ``[B, C, 64, 64]`` depth stack into ``num_tokens`` tokens of width d.
+
+    Grids: 256 tokens = 16x16 (P = 4), 64 = 8x8 (P = 8), 32 = 8x4 (P = 8 x 16).
+    """
+
+    GRIDS = {256: (16, 16), 64: (8, 8), 32: (8, 4)}
+
+    def __init__(self, in_channels: int, d_model: int, num_tokens: int = 64, image_hw=(64, 64)):
+        super().__init__()
+        if num_tokens not in self.GRIDS:
+            raise ValueError(f"num_tokens must be one of {sorted(self.GRIDS)}, got {num_tokens}")
+        gh, gw = self.GRIDS[num_tokens]
+        h, w = image_hw
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 5, stride=2, padding=2), nn.ReLU(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
+        )  # -> [B, 64, H/4, W/4]
+        sh, sw = (h // 4) // gh, (w // 4) // gw
+        self.patch = nn.Conv2d(64, d_model, kernel_size=(sh, sw), stride=(sh, sw))  # linear map of each patch
+        self.num_tokens = num_tokens
+
+    def forward(self, depth: torch.Tensor) -> torch.Tensor:
+        x = self.patch(self.stem(depth))  # [B, d, gh, gw]
+        return x.flatten(2).transpose(1, 2)  # [B, T_v, d]
+
+
+class TokenModel(nn.Module):
+    """rsl-rl model (actor or critic) over proprio + depth tokens; see the module docstring."""
+
+    is_recurrent: bool = False
+
+    def __init__(
+        self,
+        obs: TensorDict,
+        obs_groups: dict[str, list[str]],
+        obs_set: str,
+        output_dim: int,
+        backbone: str = "mamba",
+        use_proprio: bool = True,
+        use_depth: bool = True,
+        d_model: int = 128,
+        num_tokens: int = 64,
+        proprio_hidden: tuple[int, ...] = (256, 256),
+        head_hidden: tuple[int, ...] = (256, 256),
+        num_layers: int = 2,
+        d_state: int = 16,
+        d_conv: int = 4,
+        expand: int = 2,
+        num_heads: int = 4,
+        scan_impl: str = "auto",
+        distribution_cfg: dict | None = None,
+    ) -> None:
+        super().__init__()
+        if backbone not in ("mamba", "transformer", "concat", "mlp"):
+            raise ValueError(f"unknown backbone '{backbone}'")
+        groups = obs_groups[obs_set]
+        self.proprio_key = next((g for g in groups if obs[g].dim() == 2), None) if use_proprio else None
+        self.depth_key = next((g for g in groups if obs[g].dim() == 4), None) if use_depth else None
+        if self.proprio_key is None and self.depth_key is None:
+            raise ValueError(f"model '{obs_set}' has no usable observation group in {groups}")
+        self.backbone_type = backbone
+        self.is_recurrent = backbone == "mamba"
+        self.d_model = d = d_model
+        self.obs_groups = [g for g in (self.proprio_key, self.depth_key) if g is not None]
+
+        if self.proprio_key is not None:
+            p_dim = obs[self.proprio_key].shape[-1]
+            self.proprio_dim = p_dim
+            self.proprio_enc = nn.Sequential(_mlp((p_dim, *proprio_hidden)), nn.Linear(proprio_hidden[-1], d))
+        if self.depth_key is not None:
+            c, h, w = obs[self.depth_key].shape[1:]
+            self.depth_shape = (c, h, w)
+            self.depth_enc = DepthTokenizer(c, d, num_tokens, (h, w))
+        n_vis = num_tokens if self.depth_key is not None else 0
+        n_prop = 1 if self.proprio_key is not None else 0
+        self.n_prop, self.n_vis = n_prop, n_vis
+        self.seq_len = n_prop + n_vis
+
+        if backbone in ("mamba", "transformer"):
+            self.pos_emb = nn.Parameter(torch.randn(self.seq_len, d) * 0.02)
+            self.mod_emb = nn.Parameter(torch.randn(2, d) * 0.02)  # 0: proprio, 1: vision
+            self.token_norm = nn.LayerNorm(d)
+        if backbone == "mamba":
+            self.backbone = MambaBackbone(d, num_layers, d_state=d_state, d_conv=d_conv, expand=expand,
+                                          scan_impl=scan_impl)
+        elif backbone == "transformer":
+            layer = nn.TransformerEncoderLayer(d, num_heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
+            self.backbone = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
+        elif backbone == "concat" and n_vis:
+            self.vis_proj = nn.Linear(d, d)
+        pooled = d * (n_prop + (1 if n_vis else 0))
+
+        if distribution_cfg is not None:
+            dist_class, dist_cfg = resolve_class(dict(distribution_cfg))
+            self.distribution = dist_class(output_dim, **dist_cfg)
+            head_out = self.distribution.input_dim
+        else:
+            self.distribution = None
+            head_out = output_dim
+        self.head = nn.Sequential(_mlp((pooled, *head_hidden)), nn.Linear(head_hidden[-1], head_out))
+        if self.distribution is not None:  # small initial actions
+            nn.init.normal_(self.head[-1].weight, std=0.01)
+            nn.init.zeros_(self.head[-1].bias)
+        self.hidden_state: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    # ---------------------------------------------------------------------------------------------
+    def _tokens(self, proprio: torch.Tensor | None, depth: torch.Tensor | None) -> torch.Tensor:
+        """[B, S, d] tokens of one control step (before any fusion)."""
+        parts = []
+        if proprio is not None:
+            parts.append(self.proprio_enc(proprio)[:, None])
+        if depth is not None:
+            if depth.dtype == torch.uint8:
+                depth = depth.float() / 255.0
+            parts.append(self.depth_enc(depth.float()))
+        tok = torch.cat(parts, dim=1)
+        if self.backbone_type in ("mamba", "transformer"):
+            mod = torch.cat([self.mod_emb[:1].expand(self.n_prop, -1), self.mod_emb[1:].expand(self.n_vis, -1)])
+            tok = self.token_norm(tok + self.pos_emb + mod)
+        return tok
+
+    def _pool(self, out: torch.Tensor) -> torch.Tensor:
+        feats = []
+        if self.n_prop:
+            feats.append(out[:, 0])
+        if self.n_vis:
+            vis = out[:, self.n_prop :].mean(dim=1)
+            feats.append(self.vis_proj(vis) if self.backbone_type == "concat" else vis)
+        return torch.cat(feats, dim=-1)
+
+    def _inputs(self, obs: TensorDict, lead: int):
+        """Flatten ``lead`` leading dims of each group: ``[T, B, ...] -> [T*B, ...]``."""
+        p = obs[self.proprio_key] if self.proprio_key else None
+        dep = obs[self.depth_key] if self.depth_key else None
+        if lead == 2:
+            p = p.flatten(0, 1) if p is not None else None
+            dep = dep.flatten(0, 1) if dep is not None else None
+        return p, dep
+
+    def features(self, proprio, depth, state=None):
+        """Pooled features ``[B, F]`` of one step and the new recurrent state (None if not recurrent)."""
+        tok = self._tokens(proprio, depth)
+        if self.backbone_type == "mamba":
+            out, state = self.backbone(tok, state)
+        elif self.backbone_type == "transformer":
+            out = self.backbone(tok)
+        else:
+            out = tok
+        return self._pool(out), state
+
+    def forward(self, obs: TensorDict, masks=None, hidden_state=None, stochastic_output: bool = False):
+        if masks is None:  # rollout / inference: one step per env
+            p, dep = self._inputs(obs, 1)
+            b = (p if p is not None else dep).shape[0]
+            if self.is_recurrent:
+                state = self.hidden_state
+                if state is None or state[0].shape[1] != b:
+                    state = self.backbone.zero_state(b, (p if p is not None else dep).device)
+                feat, self.hidden_state = self.features(p, dep, state)
+            else:
+                feat, _ = self.features(p, dep)
+            y = self.head(feat)
+        elif self.is_recurrent:  # update: padded trajectories [T, B_traj, ...] from the stored start states
+            t, b = masks.shape
+            p, dep = self._inputs(obs, 2)
+            tok = self._tokens(p, dep).view(t, b, self.seq_len, self.d_model)
+            seq = tok.transpose(0, 1).reshape(b, t * self.seq_len, self.d_model)
+            out, _ = self.backbone(seq, hidden_state)
+            out = out.view(b, t, self.seq_len, self.d_model).transpose(0, 1).reshape(t * b, self.seq_len, -1)
+            y = self.head(self._pool(out)).view(t, b, -1)
+            y = unpad_trajectories(y, masks)
+        else:  # non-recurrent model handed padded trajectories
+            obs = unpad_trajectories(obs, masks)
+            lead = obs.batch_dims
+            p, dep = self._inputs(obs, lead)
+            feat, _ = self.features(p, dep)
+            y = self.head(feat)
+            if lead == 2:
+                y = y.view(*obs.batch_size, -1)
+        if self.distribution is not None:
+            if stochastic_output:
+                self.distribution.update(y)
+                return self.distribution.sample()
+            return self.distribution.deterministic_output(y)
+        return y
+
+    # --- recurrent-state API of rsl-rl ---------------------------------------------------------------
+    def get_hidden_state(self):
+        return self.hidden_state if self.is_recurrent else None
+
+    def reset(self, dones: torch.Tensor | None = None, hidden_state=None) -> None:
+        if not self.is_recurrent:
+            return
+        if hidden_state is not None:
+            self.hidden_state = hidden_state
+        elif self.hidden_state is not None:
+            if dones is None:
+                self.hidden_state = None
+            else:
+                keep = (~dones.bool()).view(1, -1, 1).to(self.hidden_state[0].dtype)
+                self.hidden_state = tuple(h * keep for h in self.hidden_state)  # new tensors, never in place
+
+    def detach_hidden_state(self, dones: torch.Tensor | None = None) -> None:
+        if self.is_recurrent and self.hidden_state is not None:
+            self.hidden_state = tuple(h.detach() for h in self.hidden_state)
+
+    # --- distribution API -----------------------------------------------------------------------
+    @property
+    def output_mean(self):
+        return self.distribution.mean
+
+    @property
+    def output_std(self):
+        return self.distribution.std
+
+    @property
+    def output_entropy(self):
+        return self.distribution.entropy
+
+    @property
+    def output_distribution_params(self):
+        return self.distribution.params
+
+    def get_output_log_prob(self, outputs):
+        return self.distribution.log_prob(outputs)
+
+    def get_kl_divergence(self, old_params, new_params):
+        return self.distribution.kl_divergence(old_params, new_params)
+
+    def update_normalization(self, obs) -> None:
+        pass
+
+    # --- export ---------------------------------------------------------------------------------
+    def as_jit(self) -> nn.Module:
+        from .export import JitPolicy
+
+        return JitPolicy(self)
+
+    def as_onnx(self, verbose: bool = False) -> nn.Module:
+        from .export import OnnxPolicy
+
+        return OnnxPolicy(self)
+
+    def clone_for_export(self) -> "TokenModel":
+        m = copy.deepcopy(self).cpu().eval()
+        m.hidden_state = None
+        return m

@@ -1,0 +1,95 @@
+"""Mamba-1 layer with explicit carried state (ssm state and causal-conv state).
+
+Per layer (E = expand * d_model, N = d_state, K = d_conv, R = dt_rank)::
+
+    [x_in, z] = W_in x                          x_in, z: [B, L, E]
+    xc        = SiLU(causal depthwise conv(x_in))   conv state = last K-1 x_in (pre-conv) of the previous call
+    [dt, B, C] = W_x xc ;  dt <- W_dt dt        Delta = softplus(dt + b_dt)
+    y         = selective_scan(xc, dt, b_dt, A = -exp(A_log), B, C, D, h0)
+    out       = W_out (y * SiLU(z))
+
+The block is wrapped as ``H <- LN(out + H)`` (post-norm residual, as in the paper). States never change in
+place: every call returns new tensors (rsl-rl stores the state that went *into* a step).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .scan import selective_scan
+
+
+class MambaLayer(nn.Module):
+    def __init__(self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2, scan_impl: str = "auto"):
+        super().__init__()
+        self.d_model, self.d_state, self.d_conv = d_model, d_state, d_conv
+        self.d_inner = e = expand * d_model
+        self.dt_rank = r = math.ceil(d_model / 16)
+        self.scan_impl = scan_impl
+        self.in_proj = nn.Linear(d_model, 2 * e, bias=False)
+        self.conv_weight = nn.Parameter(torch.empty(e, d_conv).uniform_(-1 / math.sqrt(d_conv), 1 / math.sqrt(d_conv)))
+        self.conv_bias = nn.Parameter(torch.zeros(e))
+        self.x_proj = nn.Linear(e, r + 2 * d_state, bias=False)
+        self.dt_proj = nn.Linear(r, e, bias=False)
+        dt = torch.exp(torch.rand(e) * (math.log(0.1) - math.log(1e-3)) + math.log(1e-3))
+        self.dt_bias = nn.Parameter(dt + torch.log(-torch.expm1(-dt)))  # inverse softplus
+        self.A_log = nn.Parameter(torch.log(torch.arange(1, d_state + 1, dtype=torch.float32)).repeat(e, 1))
+        self.D = nn.Parameter(torch.ones(e))
+        self.out_proj = nn.Linear(e, d_model, bias=False)
+        self.norm = nn.LayerNorm(d_model)
+
+    def state_dims(self) -> tuple[int, int]:
+        """Flattened widths of (ssm state, conv state) per env."""
+        return self.d_inner * self.d_state, self.d_inner * (self.d_conv - 1)
+
+    def forward(self, h: torch.Tensor, ssm: torch.Tensor, conv: torch.Tensor):
+        """``h [B, L, d]``, ``ssm [B, E, N]``, ``conv [B, E, K-1]`` -> (``[B, L, d]``, new ssm, new conv)."""
+        b, L, _ = h.shape
+        x_in, z = self.in_proj(h).chunk(2, dim=-1)
+        xp = torch.cat([conv, x_in.transpose(1, 2)], dim=-1)  # [B, E, K-1+L]
+        new_conv = xp[..., xp.shape[-1] - (self.d_conv - 1) :].contiguous()
+        xc = F.silu(F.conv1d(xp, self.conv_weight[:, None, :], self.conv_bias, groups=self.d_inner)).transpose(1, 2)
+        dt, B, C = torch.split(self.x_proj(xc), [self.dt_rank, self.d_state, self.d_state], dim=-1)
+        dt = self.dt_proj(dt)
+        A = -torch.exp(self.A_log.float())
+        y, new_ssm = selective_scan(
+            xc.contiguous(), dt.contiguous(), self.dt_bias, A, B.contiguous(), C.contiguous(), self.D, ssm,
+            impl=self.scan_impl,
+        )
+        out = self.out_proj(y * F.silu(z))
+        return self.norm(out + h), new_ssm, new_conv
+
+
+class MambaBackbone(nn.Module):
+    """``num_layers`` stacked :class:`MambaLayer` with the state carried across calls.
+
+    State layout (rsl-rl wants each hidden tensor as ``[L, N, D]``): a tuple
+    ``(ssm [num_layers, B, E*N], conv [num_layers, B, E*(K-1)])``.
+    """
+
+    def __init__(self, d_model: int, num_layers: int = 2, **kw):
+        super().__init__()
+        self.layers = nn.ModuleList(MambaLayer(d_model, **kw) for _ in range(num_layers))
+
+    def zero_state(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        ds, dc = self.layers[0].state_dims()
+        n = len(self.layers)
+        return torch.zeros(n, batch, ds, device=device), torch.zeros(n, batch, dc, device=device)
+
+    def forward(self, tokens: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]):
+        """``tokens [B, L, d]`` -> (``[B, L, d]``, new state)."""
+        ssm_all, conv_all = state
+        b = tokens.shape[0]
+        new_ssm, new_conv = [], []
+        h = tokens
+        for i, layer in enumerate(self.layers):
+            ssm = ssm_all[i].view(b, layer.d_inner, layer.d_state)
+            conv = conv_all[i].view(b, layer.d_inner, layer.d_conv - 1)
+            h, s, c = layer(h, ssm, conv)
+            new_ssm.append(s.reshape(b, -1))
+            new_conv.append(c.reshape(b, -1))
+        return h, (torch.stack(new_ssm), torch.stack(new_conv))

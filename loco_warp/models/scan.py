@@ -1,0 +1,310 @@
+"""Selective scan of Mamba-1 with an initial state, three implementations behind one contract:
+
+    y, h_L = selective_scan(u, dt, dt_bias, A, B, C, D, h0)
+
+    u, dt : [Bt, L, E]   input (after conv + SiLU) and raw (pre-softplus) step sizes
+    dt_bias: [E]         Delta = softplus(dt + dt_bias)
+    A     : [E, N]       negative diagonal state matrix
+    B, C  : [Bt, L, N]   input-dependent input / output projections
+    D     : [E]          skip
+    h0    : [Bt, E, N]   state before the first token
+    h_t   = exp(Delta_t A) * h_{t-1} + Delta_t B_t u_t ;  y_t = <C_t, h_t> + D u_t
+
+* :func:`scan_reference` -- plain autograd loop (``unbind``, no ``x[:, t]`` slicing); the oracle of the tests.
+* :class:`ChunkedScan` -- memory-lean autograd.Function: the forward keeps only the states at chunk starts,
+  the backward recomputes one chunk at a time. Never materializes ``[Bt, L, E, N]``.
+* :class:`WarpScan` -- the same algorithm as fused Warp kernels (one thread per (batch, channel), the
+  state in registers, chunk checkpoints, recompute in backward); runs on CUDA and on the Warp CPU device.
+
+:func:`selective_scan` picks WarpScan when ``N == 16`` (the compiled state width), else ChunkedScan.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+import warp as wp
+
+CHUNK = 16
+"""Tokens between stored states (memory of the stored states: L / CHUNK x [Bt, E, N])."""
+
+
+def scan_reference(u, dt, dt_bias, A, B, C, D, h0):
+    """Sequential reference; autograd through every step (memory O(L * Bt * E * N))."""
+    delta = F.softplus(dt + dt_bias)
+    h = h0
+    ys = []
+    for u_t, d_t, b_t, c_t in zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1), strict=True):
+        h = torch.exp(d_t[..., None] * A) * h + (d_t * u_t)[..., None] * b_t[:, None, :]
+        ys.append((h * c_t[:, None, :]).sum(-1) + D * u_t)
+    return torch.stack(ys, dim=1), h
+
+
+def _scan_no_grad(u, delta, A, B, C, D, h, keep_every: int | None):
+    """Loop without autograd; returns y, last state and the states at every ``keep_every``-th token."""
+    ys, kept = [], []
+    for t, (u_t, d_t, b_t, c_t) in enumerate(zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1))):
+        if keep_every and t % keep_every == 0:
+            kept.append(h)
+        h = torch.exp(d_t[..., None] * A) * h + (d_t * u_t)[..., None] * b_t[:, None, :]
+        ys.append((h * c_t[:, None, :]).sum(-1) + D * u_t)
+    return torch.stack(ys, dim=1), h, kept
+
+
+class ChunkedScan(torch.autograd.Function):
+    """Chunk-checkpointed scan in plain torch (CPU fallback and any d_state)."""
+
+    @staticmethod
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0):
+        with torch.no_grad():
+            delta = F.softplus(dt + dt_bias)
+            y, h_last, kept = _scan_no_grad(u, delta, A, B, C, D, h0, CHUNK)
+        ctx.save_for_backward(u, dt, dt_bias, A, B, C, D, *kept)
+        return y, h_last
+
+    @staticmethod
+    def backward(ctx, gy, gh_last):
+        u, dt, dt_bias, A, B, C, D, *kept = ctx.saved_tensors
+        L = u.shape[1]
+        grads = [torch.zeros_like(x) for x in (u, dt, dt_bias, A, B, C, D)]
+        gh = gh_last if gh_last is not None else torch.zeros_like(kept[0])
+        if gy is None:
+            gy = torch.zeros(u.shape, dtype=u.dtype, device=u.device)
+        for c in range(len(kept) - 1, -1, -1):
+            t0, t1 = c * CHUNK, min(L, (c + 1) * CHUNK)
+            with torch.enable_grad():
+                inputs = [x[:, t0:t1].detach().requires_grad_() for x in (u, dt)]
+                params = [x.detach().requires_grad_() for x in (dt_bias, A)]
+                bc = [x[:, t0:t1].detach().requires_grad_() for x in (B, C)]
+                d_ = D.detach().requires_grad_()
+                h_start = kept[c].detach().requires_grad_()
+                y_c, h_c = scan_reference(inputs[0], inputs[1], params[0], params[1], bc[0], bc[1], d_, h_start)
+                g = torch.autograd.grad(
+                    (y_c, h_c), (*inputs, *params, *bc, d_, h_start), (gy[:, t0:t1], gh), allow_unused=True
+                )
+            grads[0][:, t0:t1] = g[0]
+            grads[1][:, t0:t1] = g[1]
+            grads[2] += g[2]
+            grads[3] += g[3]
+            grads[4][:, t0:t1] = g[4]
+            grads[5][:, t0:t1] = g[5]
+            grads[6] += g[6]
+            gh = g[7]
+        return (*grads, gh)
+
+
+# ----------------------------------------------------------------------------------------------
+# Warp kernels (d_state fixed at 16)
+N_STATE = 16
+_vec = wp.types.vector(length=N_STATE, dtype=wp.float32)
+
+
+@wp.func
+def _softplus(x: float):
+    if x > 20.0:
+        return x
+    return wp.log(1.0 + wp.exp(x))
+
+
+@wp.kernel(enable_backward=False)
+def _scan_fwd_kernel(
+    u: wp.array3d[wp.float32],
+    dt: wp.array3d[wp.float32],
+    dt_bias: wp.array[wp.float32],
+    A: wp.array2d[wp.float32],
+    Bm: wp.array3d[wp.float32],
+    Cm: wp.array3d[wp.float32],
+    D: wp.array[wp.float32],
+    h0: wp.array3d[wp.float32],
+    chunk: int,
+    save: int,
+    y: wp.array3d[wp.float32],
+    h_ck: wp.array4d[wp.float32],
+    h_last: wp.array3d[wp.float32],
+):
+    b, e = wp.tid()
+    L = u.shape[1]
+    h = _vec()
+    a = _vec()
+    for n in range(N_STATE):
+        h[n] = h0[b, e, n]
+        a[n] = A[e, n]
+    bias = dt_bias[e]
+    d_skip = D[e]
+    for t in range(L):
+        if save != 0 and t % chunk == 0:
+            for n in range(N_STATE):
+                h_ck[b, t // chunk, e, n] = h[n]
+        x = u[b, t, e]
+        d = _softplus(dt[b, t, e] + bias)
+        acc = float(0.0)
+        for n in range(N_STATE):
+            hn = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+            h[n] = hn
+            acc += hn * Cm[b, t, n]
+        y[b, t, e] = acc + d_skip * x
+    for n in range(N_STATE):
+        h_last[b, e, n] = h[n]
+
+
+@wp.kernel(enable_backward=False)
+def _scan_bwd_kernel(
+    u: wp.array3d[wp.float32],
+    dt: wp.array3d[wp.float32],
+    dt_bias: wp.array[wp.float32],
+    A: wp.array2d[wp.float32],
+    Bm: wp.array3d[wp.float32],
+    Cm: wp.array3d[wp.float32],
+    D: wp.array[wp.float32],
+    h_ck: wp.array4d[wp.float32],
+    gy: wp.array3d[wp.float32],
+    gh_last: wp.array3d[wp.float32],
+    chunk: int,
+    scratch: wp.array4d[wp.float32],
+    gu: wp.array3d[wp.float32],
+    gdt: wp.array3d[wp.float32],
+    gB: wp.array3d[wp.float32],
+    gC: wp.array3d[wp.float32],
+    gA_part: wp.array3d[wp.float32],
+    gD_part: wp.array2d[wp.float32],
+    gbias_part: wp.array2d[wp.float32],
+    gh0: wp.array3d[wp.float32],
+):
+    b, e = wp.tid()
+    L = u.shape[1]
+    a = _vec()
+    gh = _vec()
+    ga = _vec()
+    for n in range(N_STATE):
+        a[n] = A[e, n]
+        gh[n] = gh_last[b, e, n]
+    bias = dt_bias[e]
+    d_skip = D[e]
+    gd_acc = float(0.0)
+    gbias_acc = float(0.0)
+    n_chunks = (L + chunk - 1) // chunk
+    for cc in range(n_chunks):
+        c = n_chunks - 1 - cc
+        t0 = c * chunk
+        t1 = wp.min(L, t0 + chunk)
+        # Recompute the chunk's states into scratch[b, t - t0].
+        h = _vec()
+        for n in range(N_STATE):
+            h[n] = h_ck[b, c, e, n]
+        for t in range(t0, t1):
+            x = u[b, t, e]
+            d = _softplus(dt[b, t, e] + bias)
+            for n in range(N_STATE):
+                h[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+                scratch[b, t - t0, e, n] = h[n]
+        # Adjoint sweep backwards through the chunk.
+        for tt in range(t1 - t0):
+            t = t1 - 1 - tt
+            x = u[b, t, e]
+            pre = dt[b, t, e] + bias
+            d = _softplus(pre)
+            g_y = gy[b, t, e]
+            gd_acc += g_y * x
+            gx = g_y * d_skip
+            gdelta = float(0.0)
+            for n in range(N_STATE):
+                h_prev = float(0.0)
+                if t > t0:
+                    h_prev = scratch[b, t - t0 - 1, e, n]
+                else:
+                    h_prev = h_ck[b, c, e, n]
+                h_t = scratch[b, t - t0, e, n]
+                c_n = Cm[b, t, n]
+                b_n = Bm[b, t, n]
+                g_h = gh[n] + g_y * c_n
+                wp.atomic_add(gC, b, t, n, g_y * h_t)
+                wp.atomic_add(gB, b, t, n, g_h * d * x)
+                da = wp.exp(d * a[n])
+                gdelta += g_h * (a[n] * da * h_prev + x * b_n)
+                gx += g_h * d * b_n
+                ga[n] += g_h * da * d * h_prev
+                gh[n] = g_h * da
+            g_pre = gdelta / (1.0 + wp.exp(-pre))  # softplus' = sigmoid
+            gdt[b, t, e] = g_pre
+            gbias_acc += g_pre
+            gu[b, t, e] = gx
+    for n in range(N_STATE):
+        gh0[b, e, n] = gh[n]
+        gA_part[b, e, n] = ga[n]
+    gD_part[b, e] = gd_acc
+    gbias_part[b, e] = gbias_acc
+
+
+def _launch(kernel, dim, inputs, device):
+    with wp.ScopedDevice(device):
+        stream = wp.stream_from_torch(torch.cuda.current_stream()) if device.startswith("cuda") else None
+        if stream is not None:
+            with wp.ScopedStream(stream):
+                wp.launch(kernel, dim=dim, inputs=inputs)
+        else:
+            wp.launch(kernel, dim=dim, inputs=inputs)
+
+
+def _warp_device(t: torch.Tensor) -> str:
+    return "cpu" if t.device.type == "cpu" else f"cuda:{t.device.index or 0}"
+
+
+class WarpScan(torch.autograd.Function):
+    """Fused Warp scan (forward, and backward by chunk recomputation)."""
+
+    @staticmethod
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0):
+        wp.init()
+        bt, L, e = u.shape
+        dev = _warp_device(u)
+        tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
+        n_chunks = (L + CHUNK - 1) // CHUNK
+        save = bool(ctx.needs_input_grad and any(ctx.needs_input_grad))
+        y = torch.empty(bt, L, e, device=u.device)
+        h_last = torch.empty(bt, e, N_STATE, device=u.device)
+        h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
+        _launch(
+            _scan_fwd_kernel, (bt, e),
+            [*(wp.from_torch(x) for x in tensors), CHUNK, int(save),
+             wp.from_torch(y), wp.from_torch(h_ck), wp.from_torch(h_last)],
+            dev,
+        )
+        if save:
+            ctx.save_for_backward(*tensors[:7], h_ck)
+        return y, h_last
+
+    @staticmethod
+    def backward(ctx, gy, gh_last):
+        u, dt, dt_bias, A, B, C, D, h_ck = ctx.saved_tensors
+        bt, L, e = u.shape
+        dev = _warp_device(u)
+        gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
+        gh_last = torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None else gh_last.detach().contiguous().float()
+        scratch = torch.empty(bt, CHUNK, e, N_STATE, device=u.device)
+        gu, gdt = torch.empty_like(u), torch.empty_like(dt)
+        gB, gC = torch.zeros_like(B), torch.zeros_like(C)
+        gA_part = torch.empty(bt, e, N_STATE, device=u.device)
+        gD_part = torch.empty(bt, e, device=u.device)
+        gbias_part = torch.empty(bt, e, device=u.device)
+        gh0 = torch.empty(bt, e, N_STATE, device=u.device)
+        arrays = [u, dt, dt_bias, A, B, C, D, h_ck, gy, gh_last]
+        outs = [scratch, gu, gdt, gB, gC, gA_part, gD_part, gbias_part, gh0]
+        _launch(
+            _scan_bwd_kernel, (bt, e),
+            [*(wp.from_torch(x) for x in arrays[:10]), CHUNK, *(wp.from_torch(x) for x in outs)],
+            dev,
+        )
+        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh0
+
+
+def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto"):
+    """Dispatch: ``impl`` in {"auto", "warp", "chunked", "reference"}."""
+    if impl == "auto":
+        impl = "warp" if A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
+    if impl == "warp":
+        return WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+    if impl == "chunked":
+        return ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+    if impl == "reference":
+        return scan_reference(u, dt, dt_bias, A, B, C, D, h0)
+    raise ValueError(f"unknown scan implementation '{impl}'")
