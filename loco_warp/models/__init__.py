@@ -26,7 +26,7 @@ POLICIES: dict[str, dict] = {
 """Constructor arguments of :class:`TokenModel` per ``--policy`` name."""
 
 _CLASS = "loco_warp.models:TokenModel"
-_DIST = {"class_name": "loco_warp.models:TanhGaussianDistribution", "init_std": 1.0}
+_DIST = {"class_name": "loco_warp.models:TanhGaussianDistribution", "init_std": 0.6}
 
 
 def model_cfgs(policy: str, **overrides) -> tuple[dict, dict]:

@@ -16,7 +16,7 @@
 * :class:`WarpScan` -- the same algorithm as fused Warp kernels (one thread per (batch, channel), the
   state in registers, chunk checkpoints, recompute in backward); runs on CUDA and on the Warp CPU device.
 
-:func:`selective_scan` picks WarpScan when ``N == 16`` (the compiled state width), else ChunkedScan.
+:func:`selective_scan` picks WarpScan on CUDA when ``N == 16`` (the compiled state width), else ChunkedScan.
 """
 
 from __future__ import annotations
@@ -300,7 +300,8 @@ class WarpScan(torch.autograd.Function):
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto"):
     """Dispatch: ``impl`` in {"auto", "warp", "chunked", "reference"}."""
     if impl == "auto":
-        impl = "warp" if A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
+        # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
+        impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "warp":
         return WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "chunked":

@@ -1,0 +1,35 @@
+"""Shared fixtures. Envs are expensive to build on CPU (Warp JIT on a cold cache), so share them."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+
+def make_env(task: str = "thin_obstacle", num_envs: int = 4, play: bool = False, **overrides):
+    import robots
+    from loco_warp.env import LocoEnv
+    from loco_warp.registry import get_task
+
+    cfg = get_task(task).make_env_cfg(play=play)
+    cfg.num_envs = num_envs
+    cfg.device = "cpu"
+    for path, value in overrides.items():
+        obj = cfg
+        parts = path.split("__")
+        for p in parts[:-1]:
+            obj = getattr(obj, p)
+        setattr(obj, parts[-1], value)
+    return LocoEnv(cfg, robots.get_robot(cfg.robot))
+
+
+@pytest.fixture(scope="session")
+def env():
+    """A 4-env thin_obstacle env (domain randomization on). Tests must not rely on its step count."""
+    return make_env("thin_obstacle", 4)

@@ -1,0 +1,198 @@
+"""Mamba scan and block correctness, carried state, rsl-rl round trip, tanh-Gaussian, export."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from loco_warp.models import TokenModel, model_cfgs
+from loco_warp.models.distributions import TanhGaussianDistribution
+from loco_warp.models.mamba import MambaBackbone
+from loco_warp.models.scan import ChunkedScan, WarpScan, scan_reference
+from rsl_rl.storage import RolloutStorage
+from rsl_rl.utils import resolve_class
+
+
+def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    f = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    u, dt, B, C = f(bt, L, E), f(bt, L, E), f(bt, L, N), f(bt, L, N)
+    bias = f(E) * 0.5 + bias_shift
+    A = -torch.rand(E, N, generator=g, dtype=torch.float64) * 3 - 0.1
+    return [u, dt, bias, A, B, C, f(E), f(bt, E, N)]
+
+
+@pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply], ids=["chunked", "warp"])
+@pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65)])
+def test_fast_scans_match_float64_reference(impl, bias_shift, L):
+    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=bias_shift)]
+    y, h = scan_reference(*ref)
+    gy, gh = torch.randn_like(y), torch.randn_like(h)
+    g_ref = torch.autograd.grad((y, h), ref, (gy, gh))
+    xs = [x.detach().float().requires_grad_() for x in ref]
+    y2, h2 = impl(*xs)
+    assert torch.isfinite(y2).all()
+    assert (y2.double() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
+    assert (h2.double() - h).abs().max() <= 1e-4 * max(1.0, h.abs().max().item())
+    g2 = torch.autograd.grad((y2, h2), xs, (gy.float(), gh.float()))
+    for a, b in zip(g2, g_ref, strict=True):
+        assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+
+
+@pytest.mark.parametrize("scan_impl", ["chunked", "warp"])
+def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
+    torch.manual_seed(0)
+    net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)
+    x = torch.randn(3, 40, 16, requires_grad=True)
+    y_full, s_full = net(x, net.zero_state(3, "cpu"))
+    pieces, state, start = [], net.zero_state(3, "cpu"), 0
+    for n in (1, 2, 13, 4, 20):  # includes 1-token calls and calls shorter than d_conv - 1
+        y, state = net(x[:, start:start + n], state)
+        pieces.append(y)
+        start += n
+    y_steps = torch.cat(pieces, dim=1)
+    assert (y_steps - y_full).abs().max() < 1e-5
+    assert all((a - b).abs().max() < 1e-5 for a, b in zip(state, s_full))
+    g = torch.randn_like(y_full)
+    (gx_full,) = torch.autograd.grad(y_full, x, g)
+    (gx_steps,) = torch.autograd.grad(y_steps, x, g)
+    assert (gx_full - gx_steps).abs().max() < 1e-5
+
+
+def _obs(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({"proprio": torch.randn(n, 93, generator=g),
+                       "depth": torch.rand(n, 4, 64, 64, generator=g)}, batch_size=[n])
+
+
+def _model(policy="mamba", role="actor", n=4, **kw):
+    actor_cfg, critic_cfg = model_cfgs(policy, d_model=32, num_tokens=32, proprio_hidden=(32,), head_hidden=(32,),
+                                       **kw)
+    cls, cfg = resolve_class(actor_cfg if role == "actor" else critic_cfg)
+    groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
+    return cls(_obs(n), groups, role, 12 if role == "actor" else 1, **cfg)
+
+
+def test_reset_zeroes_done_envs_and_keeps_others():
+    torch.manual_seed(0)
+    m = _model()
+    for s in range(3):
+        m(_obs(4, s))
+    before = m.get_hidden_state()
+    kept = tuple(h.clone() for h in before)
+    m.reset(torch.tensor([False, True, False, True]))
+    after = m.get_hidden_state()
+    for b, a, k in zip(before, after, kept):
+        assert torch.equal(b, k)  # the old state object was not modified in place
+        assert torch.equal(a[:, [0, 2]], k[:, [0, 2]]) and (a[:, [1, 3]] == 0).all()
+    # A reset env now behaves like a fresh model on the same observation.
+    fresh = _model()
+    fresh.load_state_dict(m.state_dict())
+    obs = _obs(4, 9)
+    assert torch.allclose(m(obs)[1], fresh(obs)[1], atol=1e-5)
+
+
+def test_forward_does_not_modify_stored_state_in_place():
+    m = _model()
+    m(_obs(4, 0))
+    h = m.get_hidden_state()
+    copy = tuple(x.clone() for x in h)
+    m(_obs(4, 1))
+    assert all(torch.equal(a, b) for a, b in zip(h, copy))
+
+
+def test_rollout_log_prob_equals_update_log_prob():
+    torch.manual_seed(0)
+    n, t = 6, 10
+    actor, critic = _model("mamba", "actor", n), _model("mamba", "critic", n)
+    storage = RolloutStorage("rl", n, t, _obs(n), [12])
+    g = torch.Generator().manual_seed(1)
+    with torch.inference_mode():
+        for step in range(t):
+            obs = _obs(n, step)
+            tr = RolloutStorage.Transition()
+            tr.hidden_states = (actor.get_hidden_state(), critic.get_hidden_state())
+            tr.actions = actor(obs, stochastic_output=True)
+            tr.actions_log_prob = actor.get_output_log_prob(tr.actions)
+            tr.distribution_params = actor.output_distribution_params
+            tr.values = critic(obs)
+            tr.observations = obs
+            tr.rewards = torch.zeros(n)
+            tr.dones = (torch.rand(n, generator=g) < 0.25)
+            storage.add_transition(tr)
+            actor.reset(tr.dones)
+            critic.reset(tr.dones)
+    storage.returns = torch.zeros_like(storage.values)
+    storage.advantages = torch.zeros_like(storage.values)
+    for batch in storage.recurrent_mini_batch_generator(2, 1):
+        actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0], stochastic_output=True)
+        lp = actor.get_output_log_prob(batch.actions)
+        assert (lp - batch.old_actions_log_prob.squeeze(-1)).abs().max() < 1e-4
+        v = critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+        assert (v - batch.values).abs().max() < 1e-4
+
+
+def test_tanh_gaussian_log_prob_matches_monte_carlo():
+    torch.manual_seed(0)
+    d = TanhGaussianDistribution(1, init_std=0.8)
+    d.update(torch.tensor([[0.3]]))
+    samples = torch.stack([d.sample() for _ in range(20000)]).flatten()
+    assert samples.abs().max() < 1.0
+    grid = torch.linspace(-0.999, 0.999, 4001)[:, None]
+    d.update(torch.full((4001, 1), 0.3))
+    density = d.log_prob(grid).exp()
+    dx = grid[1, 0] - grid[0, 0]
+    assert abs(float(density.sum() * dx) - 1.0) < 0.01  # integrates to one
+    for lo, hi in [(-0.5, 0.0), (0.2, 0.6), (0.8, 0.99)]:
+        sel = (grid[:, 0] >= lo) & (grid[:, 0] < hi)
+        p_model = float(density[sel].sum() * dx)
+        p_mc = float(((samples >= lo) & (samples < hi)).float().mean())
+        assert abs(p_model - p_mc) < 0.015, (lo, hi, p_model, p_mc)
+
+
+@pytest.mark.parametrize("policy", ["mamba", "transformer", "concat", "proprio_mlp", "mamba_vision",
+                                    "transformer_vision"])
+def test_every_policy_builds_and_runs_both_modes(policy):
+    m = _model(policy)
+    a = m(_obs(4), stochastic_output=True)
+    assert a.shape == (4, 12) and a.abs().max() <= 1.0
+    assert torch.isfinite(m.get_output_log_prob(a)).all()
+    assert m.is_recurrent == policy.startswith("mamba")
+    if policy == "proprio_mlp":
+        assert not any("depth" in k for k in m.state_dict())
+    if policy.endswith("_vision"):
+        assert not any("proprio" in k for k in m.state_dict())
+
+
+@pytest.mark.parametrize("policy", ["mamba", "concat"])
+def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy):
+    import onnxruntime as ort
+
+    from loco_warp.models.export import export_jit, export_onnx
+
+    torch.manual_seed(0)
+    m = _model(policy, n=1).eval()
+    export_onnx(m, str(tmp_path / "p.onnx"))
+    jit = export_jit(m, str(tmp_path / "p.pt"))
+    jit = torch.jit.load(str(tmp_path / "p.pt"))
+    sess = ort.InferenceSession(str(tmp_path / "p.onnx"))
+    state = m.backbone.zero_state(1, "cpu") if m.is_recurrent else ()
+    state = tuple(s.numpy() for s in state)
+    with torch.no_grad():
+        for step in range(30):
+            obs = _obs(1, step)
+            eager = m(obs)
+            feeds = {"proprio": obs["proprio"].numpy(), "depth": obs["depth"].numpy()}
+            if m.is_recurrent:
+                feeds.update(ssm_in=state[0], conv_in=state[1])
+            out = sess.run(None, feeds)
+            if m.is_recurrent:
+                state = (out[1], out[2])
+            assert abs(out[0] - eager.numpy()).max() < 1e-4
+            assert (jit(obs["proprio"], obs["depth"]) - eager).abs().max() < 1e-4
+            if step in (9, 19):  # episode resets
+                m.reset(torch.tensor([True]))
+                jit.reset()
+                if m.is_recurrent:
+                    state = tuple(s * 0 for s in state)
