@@ -36,8 +36,8 @@ def main() -> None:
         resume_path = latest_checkpoint(args.log_root, spec.name)
     ckpt = load_checkpoint(resume_path) if resume_path else None  # fail before building the env
 
-    env = make_env(env_cfg)
     log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)
+    env = make_env(env_cfg)
     runner, rsl_cfg = make_runner(env, train_cfg, log_dir, args.run_name or "")
     if ckpt is not None:
         load_into_runner(runner, resume_path, ckpt, load_optimizer=True)

@@ -1,0 +1,108 @@
+"""train.py / play.py / export.py end to end, and every bad input gives a one-line error with exit code 2."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FAST = ["--set", "env.episode_length=40"]
+
+
+def run(script, *args, timeout=600):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", script), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("logs")
+    r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
+            "--log_root", str(root), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return root
+
+
+def test_train_writes_checkpoint_and_config(trained):
+    runs = glob.glob(str(trained / "thin_obstacle" / "*"))
+    assert len(runs) == 1
+    ckpts = sorted(glob.glob(os.path.join(runs[0], "model_*.pt")))
+    assert ckpts, "no checkpoint written"
+    ckpt = torch.load(ckpts[-1], weights_only=False)
+    assert {"actor_state_dict", "critic_state_dict", "optimizer_state_dict"} <= set(ckpt)
+    cfg = json.load(open(os.path.join(runs[0], "config.json")))
+    assert cfg["policy"] == "mamba" and cfg["env"]["num_envs"] == 4
+    assert cfg["obs_shapes"] == {"proprio": [93], "depth": [4, 64, 64]}
+    assert cfg["rsl_rl"]["algorithm"]["gamma"] == 0.99 and cfg["rsl_rl"]["num_steps_per_env"] == 24
+    assert glob.glob(os.path.join(runs[0], "events.out.tfevents*")), "no tensorboard log"
+
+
+def test_play_loads_latest_checkpoint(trained):
+    r = run("play.py", "--task", "thin_obstacle", "--num_envs", "4", "--episodes", "4", "--device", "cpu",
+            "--log_root", str(trained), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "return:" in r.stdout and "distance:" in r.stdout and "collisions:" in r.stdout
+
+
+def test_export_writes_onnx_and_torchscript(trained, tmp_path):
+    r = run("export.py", "--task", "thin_obstacle", "--device", "cpu", "--log_root", str(trained),
+            "--out", str(tmp_path / "exp"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "exp" / "policy.onnx").exists() and (tmp_path / "exp" / "policy.pt").exists()
+
+
+def _one_line_error(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, r.stderr[-2000:]
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_unknown_task_lists_registered_tasks():
+    _one_line_error(run("train.py", "--task", "moon_walk"), "moon_walk", "thin_obstacle")
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "abc", "2.5"])
+def test_bad_num_envs(value):
+    _one_line_error(run("train.py", "--num_envs", value), "positive integer")
+
+
+def test_missing_checkpoint(tmp_path):
+    _one_line_error(run("play.py", "--checkpoint", str(tmp_path / "nope.pt")), "nope.pt", "does not exist")
+
+
+def test_no_run_to_play(tmp_path):
+    _one_line_error(run("play.py", "--log_root", str(tmp_path)), "no checkpoint")
+
+
+def test_corrupt_checkpoint(tmp_path):
+    bad = tmp_path / "model_3.pt"
+    bad.write_bytes(b"this is not a checkpoint")
+    _one_line_error(run("play.py", "--checkpoint", str(bad), "--device", "cpu"), "model_3.pt", "corrupt")
+
+
+def test_incompatible_checkpoint(trained, tmp_path):
+    ckpt = sorted(glob.glob(str(trained / "thin_obstacle" / "*" / "model_*.pt")))[-1]
+    d = torch.load(ckpt, weights_only=False)
+    d["actor_state_dict"] = {k + "_x": v for k, v in d["actor_state_dict"].items()}
+    foreign = tmp_path / "model_0.pt"
+    torch.save(d, foreign)
+    r = run("play.py", "--checkpoint", str(foreign), "--device", "cpu", "--num_envs", "2", *FAST)
+    _one_line_error(r, "model_0.pt", "incompatible", "actor")
+
+
+def test_bad_override_and_device():
+    _one_line_error(run("train.py", "--set", "env.no_such_field=3"), "no_such_field")
+    _one_line_error(run("train.py", "--device", "tpu7", "--num_envs", "1"), "tpu7")
+
+
+def test_log_dir_with_checkpoints_is_not_overwritten(trained):
+    run_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    _one_line_error(run("train.py", "--log_dir", run_dir, "--num_envs", "1"), "already holds checkpoints")
