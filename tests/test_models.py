@@ -196,3 +196,17 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
                 jit.reset()
                 if m.is_recurrent:
                     state = tuple(s * 0 for s in state)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
+def test_cuda_warp_scan_matches_reference():
+    ref = [x.requires_grad_() for x in _scan_inputs(bt=5, L=130, E=64, bias_shift=1.0)]
+    y, h = scan_reference(*ref)
+    gy, gh = torch.randn_like(y), torch.randn_like(h)
+    g_ref = torch.autograd.grad((y, h), ref, (gy, gh))
+    xs = [x.detach().float().cuda().requires_grad_() for x in ref]
+    y2, h2 = WarpScan.apply(*xs)
+    g2 = torch.autograd.grad((y2, h2), xs, (gy.float().cuda(), gh.float().cuda()))
+    assert (y2.double().cpu() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
+    for a, b in zip(g2, g_ref, strict=True):
+        assert (a.double().cpu() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())

@@ -1,0 +1,187 @@
+"""Efficiency report of a policy (the paper's Table 4): parameters, FLOPs per control step, memory and latency.
+
+    python scripts/model_stats.py --policy mamba [--tokens 64] [--num_envs 4096] [--ppo_update]
+
+Reports, on the current device: parameters of actor and critic; FLOPs of one control step per env
+(matmuls/convs counted by torch's FlopCounterMode plus the scan, counted analytically); latency and peak memory
+of an actor+critic rollout step for --num_envs envs with carried state; latency and peak memory of a training
+mini-batch (fwd+bwd of actor and critic over --train_trajectories padded 24-step trajectories); the size of the
+stored hidden states; and with --ppo_update, the wall time of a full rsl-rl PPO update over num_envs x 24 steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+
+from loco_warp.cli import UserError, positive_int, run_main  # noqa: E402
+from loco_warp.models import POLICIES, model_cfgs  # noqa: E402
+from loco_warp.train_cfg import TrainCfg, to_rsl_rl  # noqa: E402
+from rsl_rl.utils import resolve_class  # noqa: E402
+
+
+def _obs(n, device, t=None):
+    lead = (n,) if t is None else (t, n)
+    return TensorDict({"proprio": torch.randn(*lead, 93, device=device),
+                       "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
+
+
+def _build(policy, tokens, n, device):
+    actor_cfg, critic_cfg = model_cfgs(policy, num_tokens=tokens)
+    groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
+    obs = _obs(n, device)
+    cls, cfg = resolve_class(actor_cfg)
+    actor = cls(obs, groups, "actor", 12, **cfg).to(device)
+    cls, cfg = resolve_class(critic_cfg)
+    critic = cls(obs, groups, "critic", 1, **cfg).to(device)
+    return actor, critic
+
+
+def _sync(device):
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _timed(fn, device, repeats):
+    fn()
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    _sync(device)
+    return (time.perf_counter() - t0) / repeats * 1e3
+
+
+def _peak(fn, device):
+    if not device.startswith("cuda"):
+        fn()
+        return float("nan")
+    torch.cuda.empty_cache()
+    torch.cuda.reset_peak_memory_stats()
+    base = torch.cuda.memory_allocated()
+    fn()
+    _sync(device)
+    return (torch.cuda.max_memory_allocated() - base) / 2**30
+
+
+def _flops_per_step(model):
+    from torch.utils.flop_counter import FlopCounterMode
+
+    obs = _obs(1, "cpu")
+    m = model.clone_for_export() if hasattr(model, "clone_for_export") else model
+    with torch.no_grad(), FlopCounterMode(display=False) as fc:
+        m(obs)
+    flops = fc.get_total_flops()
+    if m.is_recurrent:  # the scan is a custom kernel: ~7 flops per (channel, state) per token per layer
+        layer = m.backbone.layers[0]
+        flops += 7 * layer.d_inner * layer.d_state * m.seq_len * len(m.backbone.layers)
+    return flops
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--policy", default="mamba", help=", ".join(POLICIES))
+    p.add_argument("--tokens", type=int, default=64, choices=[32, 64, 256], help="visual tokens")
+    p.add_argument("--num_envs", type=positive_int, default=4096)
+    p.add_argument("--train_trajectories", type=positive_int, default=1024, help="trajectories per mini-batch")
+    p.add_argument("--steps", type=positive_int, default=24, help="steps per trajectory")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--repeats", type=positive_int, default=10)
+    p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
+    p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
+    args = p.parse_args()
+    if args.policy not in POLICIES:
+        raise UserError(f"unknown policy '{args.policy}'; available: {', '.join(POLICIES)}")
+    dev = args.device
+    n = args.num_envs
+    actor, critic = _build(args.policy, args.tokens, n, dev)
+    report = {"policy": args.policy, "tokens": args.tokens, "device": torch.cuda.get_device_name(dev)
+              if dev.startswith("cuda") else "cpu"}
+    report["params_actor"] = sum(x.numel() for x in actor.parameters())
+    report["params_critic"] = sum(x.numel() for x in critic.parameters())
+    report["flops_per_step_actor"] = _flops_per_step(actor)
+    report["flops_per_step_critic"] = _flops_per_step(critic)
+
+    obs = _obs(n, dev)
+
+    def rollout():
+        with torch.inference_mode():
+            actor(obs, stochastic_output=True)
+            critic(obs)
+
+    report["rollout_ms"] = _timed(rollout, dev, args.repeats)
+    report["rollout_peak_gib"] = _peak(rollout, dev)
+
+    t, b = args.steps, args.train_trajectories
+    tobs = _obs(b, dev, t)
+    masks = torch.ones(t, b, dtype=torch.bool, device=dev)
+    hs_a = actor.backbone.zero_state(b, dev) if actor.is_recurrent else None
+    hs_c = critic.backbone.zero_state(b, dev) if critic.is_recurrent else None
+
+    def train_step():
+        if actor.is_recurrent:
+            actor(tobs, masks=masks, hidden_state=hs_a, stochastic_output=True)
+            v = critic(tobs, masks=masks, hidden_state=hs_c)
+        else:
+            flat = tobs.flatten(0, 1)
+            actor(flat, stochastic_output=True)
+            v = critic(flat)
+        loss = actor.output_mean.sum() + v.sum()
+        loss.backward()
+
+    report["train_minibatch"] = f"{b} trajectories x {t} steps"
+    report["train_minibatch_ms"] = _timed(train_step, dev, max(1, args.repeats // 2))
+    report["train_minibatch_peak_gib"] = _peak(train_step, dev)
+    if actor.is_recurrent:
+        per_env_step = sum(h.numel() for h in actor.backbone.zero_state(1, "cpu")) * 4  # bytes, [L, 1, D] each
+        report["stored_hidden_gib_actor_critic"] = 2 * per_env_step * n * t / 2**30
+
+    if args.ppo_update:
+        report.update(_ppo_update(actor, critic, n, t, dev, args))
+
+    width = max(len(k) for k in report)
+    for k, v in report.items():
+        print(f"{k:<{width}}  {v:,.3f}" if isinstance(v, float) else f"{k:<{width}}  {v:,}" if isinstance(v, int)
+              else f"{k:<{width}}  {v}")
+    print(json.dumps(report))
+
+
+def _ppo_update(actor, critic, n, t, dev, args):
+    from rsl_rl.algorithms import PPO
+    from rsl_rl.storage import RolloutStorage
+
+    cfg = TrainCfg(policy=args.policy)
+    if args.mini_batch_size:
+        cfg.ppo.mini_batch_size = args.mini_batch_size
+    alg_cfg = dict(to_rsl_rl(cfg, n)["algorithm"])
+    alg_cfg.pop("class_name")
+    obs = _obs(n, dev)
+    storage = RolloutStorage("rl", n, t, obs, [12], dev)
+    alg = PPO(actor, critic, storage, device=dev, **alg_cfg)
+    alg.train_mode()
+    g = torch.Generator(device=dev).manual_seed(0)
+    with torch.inference_mode():
+        for _ in range(t):
+            actions = alg.act(obs)
+            rewards = torch.randn(n, device=dev)
+            dones = torch.rand(n, device=dev, generator=g) < 0.02
+            alg.process_env_step(obs, rewards, dones, {"time_outs": torch.zeros(n, dtype=torch.bool, device=dev)})
+        alg.compute_returns(obs)
+    _sync(dev)
+    t0 = time.perf_counter()
+    alg.update()
+    _sync(dev)
+    return {"ppo_update_s": time.perf_counter() - t0, "ppo_num_mini_batches": alg_cfg["num_mini_batches"],
+            "ppo_epochs": alg_cfg["num_learning_epochs"]}
+
+
+if __name__ == "__main__":
+    run_main(main)
