@@ -111,14 +111,18 @@ class TerrainCfg:
     """Ground: a plane, or one shared heightfield whose tiles give envs different ground."""
 
     generator: Callable[..., Any] | None = None
-    """``fn(cfg, rng) -> (heights [rows, cols] m, cell size m)`` of ONE tile row-major, or None for a flat plane.
-    Rows of tiles get the difficulty ``row / (num_rows - 1)`` passed as ``difficulty=``."""
-    num_rows: int = 5
-    """Tile rows (difficulty levels)."""
-    num_cols: int = 8
-    """Tile columns (variants of the same difficulty)."""
-    tile_size: float = 8.0
-    """Edge length of one square tile [m]."""
+    """``fn(cfg, rng, shape=(ny, nx), difficulty=d) -> heights [ny, nx]`` [m] of ONE tile, or None for a flat
+    plane. Tile row r gets ``difficulty = r / (num_rows - 1)``; ``rng`` is a seeded ``numpy.random.Generator``."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``generator``."""
+    num_rows: int = 10
+    """Tile rows along y (difficulty levels)."""
+    num_cols: int = 2
+    """Tile columns along x (variants of each difficulty)."""
+    tile_length: float = 34.0
+    """Tile extent along +x, the walking direction (an episode at 1.6 m/s covers ~32 m) [m]."""
+    tile_width: float = 3.0
+    """Tile extent along y [m]."""
     cell_size: float = 0.05
     """Heightfield resolution [m]."""
     max_height: float = 0.05

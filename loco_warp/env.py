@@ -109,6 +109,10 @@ class LocoEnv(VecEnv):
         self.mass_scale = torch.ones(n, self.sim.bodies_per_world, device=dev)
         self.inertia_scale = torch.ones(n, self.sim.bodies_per_world, device=dev)
 
+        if not self.terrain.flat:  # starting rows: the easiest ones under the curriculum, else all
+            hi = cfg.terrain.init_max_row if cfg.terrain.curriculum else self.terrain.num_rows - 1
+            self.tile_row = torch.randint(0, min(hi, self.terrain.num_rows - 1) + 1, (n,), device=dev,
+                                          generator=self.gen)
         self._fk_mask = wp.from_torch(self.sim.reset_mask[:n], dtype=wp.bool)
         self.extras: dict = {"log": {}}
         self._reset_envs(torch.ones(n, dtype=torch.bool, device=dev))
@@ -248,10 +252,10 @@ class LocoEnv(VecEnv):
         tc = self.cfg.terrain
         if self.terrain.flat or not tc.curriculum:
             return
-        # legged_gym's rule: promote envs that walked more than half a tile, demote those under a quarter.
+        # legged_gym's rule: promote envs that walked more than half a tile, demote those under a quarter of it.
         walked = self.progress
-        up = mask & (walked > 0.5 * self.terrain.tile) & (self.episode_length_buf > 0)
-        down = mask & (walked < 0.25 * self.terrain.tile) & (self.episode_length_buf > 0) & ~up
+        up = mask & (walked > 0.5 * self.terrain.length) & (self.episode_length_buf > 0)
+        down = mask & (walked < 0.25 * self.terrain.length) & (self.episode_length_buf > 0) & ~up
         row = self.tile_row + up.long() - down.long()
         self.tile_row = torch.where(mask, row.clamp(0, self.terrain.num_rows - 1), self.tile_row)
 
@@ -262,9 +266,6 @@ class LocoEnv(VecEnv):
         if not self.terrain.flat:
             col = torch.randint(0, self.terrain.num_cols, (n,), device=dev, generator=g)
             self.tile_col = torch.where(mask, col, self.tile_col)
-            if self.common_step_counter == 0:
-                hi = self.cfg.terrain.init_max_row if self.cfg.terrain.curriculum else self.terrain.num_rows - 1
-                self.tile_row = torch.randint(0, hi + 1, (n,), device=dev, generator=g)
         xy = self.terrain.tile_origin(self.tile_row, self.tile_col)
         ground = self.terrain.height_at(xy)
         origin = torch.cat([xy, ground[:, None]], dim=-1)

@@ -37,7 +37,8 @@ def register_task(name: str, *, make_env_cfg, make_train_cfg, description: str =
 
 def _discover() -> None:
     # Importing the top-level ``tasks`` package imports every task folder, which registers itself.
-    importlib.import_module("tasks")
+    package = importlib.import_module("tasks")
+    getattr(package, "discover", lambda: None)()
 
 
 def list_tasks() -> list[str]:

@@ -18,6 +18,7 @@ from newton.sensors import SensorCamera, SensorContact
 
 from .config import EnvCfg
 from .robot import RobotCfg
+from .terrain import Terrain
 
 PARK_Z = -20.0
 """Height of parked (inactive) obstacles [m]; far below any terrain, static, so they never interact."""
@@ -42,75 +43,6 @@ def camera_mount_transform(robot: RobotCfg) -> wp.transform:
     q_align = wp.quat_from_matrix(wp.mat33(0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0))
     q_pitch = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.radians(robot.camera_pitch_deg))
     return wp.transform(wp.vec3(*robot.camera_pos), wp.mul(q_pitch, q_align))
-
-
-class Terrain:
-    """A shared heightfield made of ``num_rows x num_cols`` tiles, or a flat plane.
-
-    Attributes:
-        heights: ``[rows_cells, cols_cells]`` float32 torch tensor of ground heights [m] (zeros for a plane),
-            indexed ``heights[iy, ix]`` with x = x0 + ix * cell_size, y = y0 + iy * cell_size.
-    """
-
-    def __init__(self, cfg: EnvCfg, device: str):
-        tc = cfg.terrain
-        self.flat = tc.generator is None
-        self.num_rows, self.num_cols = (1, 1) if self.flat else (tc.num_rows, tc.num_cols)
-        self.tile = tc.tile_size
-        self.cell = tc.cell_size
-        # Tiles are stacked along y (rows = difficulty) and x (cols = variants); x0/y0: lower corner.
-        self.x0 = -1.0
-        self.y0 = -0.5 * self.tile * self.num_rows
-        if self.flat:
-            self.heights_np = np.zeros((2, 2), dtype=np.float32)
-        else:
-            rng = np.random.default_rng(tc.seed)
-            n = int(round(self.tile / self.cell))
-            full = np.zeros((n * self.num_rows + 1, n * self.num_cols + 1), dtype=np.float32)
-            for r in range(self.num_rows):
-                difficulty = r / max(1, self.num_rows - 1)
-                for c in range(self.num_cols):
-                    tile = np.asarray(tc.generator(tc, rng, n=n, difficulty=difficulty), dtype=np.float32)
-                    if tile.shape != (n, n):
-                        raise ValueError(f"terrain generator returned shape {tile.shape}, expected {(n, n)}")
-                    full[r * n : (r + 1) * n, c * n : (c + 1) * n] = tile
-            self.heights_np = full
-        self.heights = torch.as_tensor(self.heights_np, device=device)
-
-    def add_to(self, builder: newton.ModelBuilder, shape_cfg) -> int:
-        if self.flat:
-            return builder.add_ground_plane(cfg=shape_cfg, label="ground")
-        rows, cols = self.heights_np.shape
-        hx = 0.5 * (cols - 1) * self.cell
-        hy = 0.5 * (rows - 1) * self.cell
-        lo, hi = float(self.heights_np.min()), float(self.heights_np.max())
-        hi = max(hi, lo + 1e-3)
-        hf = newton.Heightfield(
-            data=(self.heights_np - lo) / (hi - lo), nrow=rows, ncol=cols, hx=hx, hy=hy, min_z=lo, max_z=hi
-        )
-        center = wp.vec3(self.x0 + hx, self.y0 + hy, 0.0)
-        # A plane well below the heightfield catches anything that leaves the tiles.
-        builder.add_ground_plane(height=lo - 0.5, cfg=shape_cfg, label="ground_below")
-        return builder.add_shape_heightfield(
-            xform=wp.transform(center, wp.quat_identity()), heightfield=hf, cfg=shape_cfg, label="ground"
-        )
-
-    def tile_origin(self, row: torch.Tensor, col: torch.Tensor) -> torch.Tensor:
-        """Spawn point ``[N, 2]`` (x, y) of tile (row, col): 1 m after the tile's -x edge, centered in y [m]."""
-        x = self.x0 + col.float() * self.tile + 1.0
-        y = self.y0 + (row.float() + 0.5) * self.tile
-        return torch.stack([x, y], dim=-1)
-
-    def height_at(self, xy: torch.Tensor) -> torch.Tensor:
-        """Ground height [m] under points ``[N, 2]`` (nearest cell; 0 off the heightfield)."""
-        if self.flat:
-            return torch.zeros(xy.shape[0], device=xy.device)
-        ix = torch.round((xy[:, 0] - self.x0) / self.cell).long()
-        iy = torch.round((xy[:, 1] - self.y0) / self.cell).long()
-        rows, cols = self.heights.shape
-        inside = (ix >= 0) & (ix < cols) & (iy >= 0) & (iy < rows)
-        h = self.heights[iy.clamp(0, rows - 1), ix.clamp(0, cols - 1)]
-        return torch.where(inside, h, torch.zeros_like(h))
 
 
 class Simulation:

@@ -4,6 +4,12 @@
 import importlib
 import pkgutil
 
-for _m in pkgutil.iter_modules(__path__):
-    if _m.ispkg and not _m.name.startswith("_"):
-        importlib.import_module(f"{__name__}.{_m.name}")
+
+def discover() -> None:
+    """Import every task sub-package on ``__path__`` (idempotent; picks up folders added later)."""
+    for m in pkgutil.iter_modules(__path__):
+        if m.ispkg and not m.name.startswith("_"):
+            importlib.import_module(f"{__name__}.{m.name}")
+
+
+discover()

@@ -106,3 +106,31 @@ def test_bad_override_and_device():
 def test_log_dir_with_checkpoints_is_not_overwritten(trained):
     run_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
     _one_line_error(run("train.py", "--log_dir", run_dir, "--num_envs", "1"), "already holds checkpoints")
+
+
+def test_zero_shot_play_on_other_tasks(trained):
+    ckpt_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    for task in ("rugged", "dynamic_obstacle"):
+        r = run("play.py", "--task", task, "--checkpoint", ckpt_dir, "--num_envs", "2", "--episodes", "2",
+                "--device", "cpu", *FAST)
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert f"on task {task}" in r.stdout and "return:" in r.stdout
+
+
+def test_zero_shot_with_other_observation_spaces_is_refused(trained):
+    ckpt_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    r = run("play.py", "--task", "rugged", "--checkpoint", ckpt_dir, "--num_envs", "2", "--device", "cpu",
+            "--set", "env.camera.stack=2")
+    _one_line_error(r, "trained with observations", "rugged")
+
+
+def test_snapshot_writes_pictures(tmp_path):
+    r = run("snapshot.py", "--task", "thin_obstacle_rugged", "--num_envs", "4", "--device", "cpu", "--steps", "2",
+            "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    from PIL import Image
+
+    for name in ("depth.png", "third_person.png", "top_down.png"):
+        im = Image.open(tmp_path / name)
+        assert im.size[0] > 64 and len(set(im.getdata())) > 10, name  # not blank
+    assert "obstacle_" in (tmp_path / "scene.usda").read_text()

@@ -1,0 +1,18 @@
+"""Config factories of thin_obstacle_rugged: the obstacles of thin_obstacle on the ground of rugged."""
+
+from loco_warp.train_cfg import TrainCfg
+from tasks.rugged.config import make_terrain_cfg
+from tasks.thin_obstacle.config import make_env_cfg as make_thin_obstacle_cfg
+
+
+def make_env_cfg(play: bool = False):
+    cfg = make_thin_obstacle_cfg(play=play)
+    cfg.task = "thin_obstacle_rugged"
+    cfg.terrain = make_terrain_cfg()
+    if play:
+        cfg.terrain.curriculum = False
+    return cfg
+
+
+def make_train_cfg() -> TrainCfg:
+    return TrainCfg()
