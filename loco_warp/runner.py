@@ -49,9 +49,18 @@ def make_env(env_cfg):
         raise UserError(str(e)) from None
 
 
+def configure_torch() -> None:
+    """TF32 matmuls/convolutions on Ampere+ GPUs (float32 storage, ~3x faster GEMMs; PPO does not notice)."""
+    import torch
+
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+
+
 def make_runner(env, train_cfg, log_dir: str | None, run_name: str = ""):
     from rsl_rl.runners import OnPolicyRunner
 
+    configure_torch()
     from .train_cfg import to_rsl_rl
 
     rsl_cfg = to_rsl_rl(train_cfg, env.num_envs, run_name)

@@ -50,6 +50,7 @@ def main() -> None:
     p.add_argument("--steps", type=positive_int, default=50, help="timed control steps per measurement")
     p.add_argument("--iterations", type=positive_int, default=2, help="timed PPO iterations")
     p.add_argument("--skip_ppo", action="store_true", help="skip the PPO-iteration measurement")
+    p.add_argument("--profile", action="store_true", help="print the top kernels of one env step + policy")
     args = p.parse_args()
     if args.num_envs is None:
         args.num_envs = 1024
@@ -73,6 +74,14 @@ def main() -> None:
             policy.reset(dones)
 
     rows["env step + policy"] = _rate(env_step, args.steps, n, dev)
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            for _ in range(3):
+                env_step()
+            _sync(dev)
+        print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=20, max_name_column_width=60))
     if not args.skip_ppo:
         runner.alg.train_mode()
         runner.learn(1)  # warm-up

@@ -24,6 +24,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from loco_warp.cli import UserError, positive_int, run_main  # noqa: E402
 from loco_warp.models import POLICIES, model_cfgs  # noqa: E402
+from loco_warp.runner import configure_torch  # noqa: E402
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl  # noqa: E402
 from rsl_rl.utils import resolve_class  # noqa: E402
 
@@ -97,7 +98,9 @@ def main() -> None:
     p.add_argument("--repeats", type=positive_int, default=10)
     p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
     p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
+    p.add_argument("--profile", action="store_true", help="print the top CUDA kernels of rollout and training")
     args = p.parse_args()
+    configure_torch()
     if args.policy not in POLICIES:
         raise UserError(f"unknown policy '{args.policy}'; available: {', '.join(POLICIES)}")
     dev = args.device
@@ -140,7 +143,11 @@ def main() -> None:
     report["train_minibatch"] = f"{b} trajectories x {t} steps"
     report["train_minibatch_ms"] = _timed(train_step, dev, max(1, args.repeats // 2))
     report["train_minibatch_peak_gib"] = _peak(train_step, dev)
+    if args.profile:
+        _profile("rollout step", rollout)
+        _profile("training mini-batch", train_step)
     if actor.is_recurrent:
+        report.update(_scan_bench(actor, b, t, dev))
         per_env_step = sum(h.numel() for h in actor.backbone.zero_state(1, "cpu")) * 4  # bytes, [L, 1, D] each
         report["stored_hidden_gib_actor_critic"] = 2 * per_env_step * n * t / 2**30
 
@@ -152,6 +159,42 @@ def main() -> None:
         print(f"{k:<{width}}  {v:,.3f}" if isinstance(v, float) else f"{k:<{width}}  {v:,}" if isinstance(v, int)
               else f"{k:<{width}}  {v}")
     print(json.dumps(report))
+
+
+def _profile(name, fn):
+    from torch.profiler import ProfilerActivity, profile
+
+    fn()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize()
+    print(f"--- {name}: top kernels by CUDA time")
+    print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=15, max_name_column_width=60))
+
+
+def _scan_bench(model, b, t, dev):
+    """Time of the selective scan alone (one layer) at the rollout and training shapes."""
+    from loco_warp.models.scan import selective_scan
+
+    layer = model.backbone.layers[0]
+    e, n_state = layer.d_inner, layer.d_state
+    out = {}
+    for label, bt, length in (("rollout", 4096, model.seq_len), ("train", b, t * model.seq_len)):
+        xs = [torch.randn(bt, length, e, device=dev), torch.randn(bt, length, e, device=dev),
+              layer.dt_bias.detach(), -torch.exp(layer.A_log.detach()),
+              torch.randn(bt, length, n_state, device=dev), torch.randn(bt, length, n_state, device=dev),
+              layer.D.detach(), torch.zeros(bt, e, n_state, device=dev)]
+        with torch.no_grad():
+            out[f"scan_fwd_ms_{label}"] = _timed(lambda: selective_scan(*xs), dev, 3)
+        if label == "train":
+            req = [x.clone().requires_grad_() for x in xs]
+
+            def fwd_bwd():
+                y, h = selective_scan(*req)
+                torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
+
+            out["scan_fwd_bwd_ms_train"] = _timed(fwd_bwd, dev, 3)
+    return out
 
 
 def _ppo_update(actor, critic, n, t, dev, args):

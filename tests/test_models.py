@@ -210,3 +210,15 @@ def test_cuda_warp_scan_matches_reference():
     assert (y2.double().cpu() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
     for a, b in zip(g2, g_ref, strict=True):
         assert (a.double().cpu() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+
+
+def test_activation_checkpointing_gives_the_same_gradients():
+    torch.manual_seed(0)
+    net = MambaBackbone(16, num_layers=2, scan_impl="chunked")
+    x = torch.randn(2, 30, 16, requires_grad=True)
+    grads = []
+    for ckpt in (False, True):
+        y, _ = net(x, net.zero_state(2, "cpu"), checkpoint_layers=ckpt)
+        grads.append(torch.autograd.grad(y.square().sum(), [x, *net.parameters()]))
+    for a, b in zip(*grads, strict=True):
+        assert torch.allclose(a, b, atol=1e-6)

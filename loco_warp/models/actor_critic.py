@@ -89,6 +89,7 @@ class TokenModel(nn.Module):
         expand: int = 2,
         num_heads: int = 4,
         scan_impl: str = "auto",
+        checkpoint_layers: bool = True,
         distribution_cfg: dict | None = None,
     ) -> None:
         super().__init__()
@@ -101,6 +102,7 @@ class TokenModel(nn.Module):
             raise ValueError(f"model '{obs_set}' has no usable observation group in {groups}")
         self.backbone_type = backbone
         self.is_recurrent = backbone == "mamba"
+        self.checkpoint_layers = checkpoint_layers
         self.d_model = d = d_model
         self.obs_groups = [g for g in (self.proprio_key, self.depth_key) if g is not None]
 
@@ -206,7 +208,7 @@ class TokenModel(nn.Module):
             p, dep = self._inputs(obs, 2)
             tok = self._tokens(p, dep).view(t, b, self.seq_len, self.d_model)
             seq = tok.transpose(0, 1).reshape(b, t * self.seq_len, self.d_model)
-            out, _ = self.backbone(seq, hidden_state)
+            out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers)
             out = out.view(b, t, self.seq_len, self.d_model).transpose(0, 1).reshape(t * b, self.seq_len, -1)
             y = self.head(self._pool(out)).view(t, b, -1)
             y = unpad_trajectories(y, masks)

@@ -19,6 +19,7 @@ import math
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from .scan import selective_scan
 
@@ -80,8 +81,13 @@ class MambaBackbone(nn.Module):
         n = len(self.layers)
         return torch.zeros(n, batch, ds, device=device), torch.zeros(n, batch, dc, device=device)
 
-    def forward(self, tokens: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor]):
-        """``tokens [B, L, d]`` -> (``[B, L, d]``, new state)."""
+    def forward(self, tokens: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor], checkpoint_layers: bool = False):
+        """``tokens [B, L, d]`` -> (``[B, L, d]``, new state).
+
+        ``checkpoint_layers`` keeps only each layer's input for backward and recomputes the layer (activation
+        checkpointing): ~13 KB per token per layer less memory for ~1/3 more compute, what lets PPO train on
+        1024+ padded trajectories of 24 x 65 tokens per mini-batch.
+        """
         ssm_all, conv_all = state
         b = tokens.shape[0]
         new_ssm, new_conv = [], []
@@ -89,7 +95,10 @@ class MambaBackbone(nn.Module):
         for i, layer in enumerate(self.layers):
             ssm = ssm_all[i].view(b, layer.d_inner, layer.d_state)
             conv = conv_all[i].view(b, layer.d_inner, layer.d_conv - 1)
-            h, s, c = layer(h, ssm, conv)
+            if checkpoint_layers and torch.is_grad_enabled():
+                h, s, c = checkpoint(layer, h, ssm, conv, use_reentrant=False)
+            else:
+                h, s, c = layer(h, ssm, conv)
             new_ssm.append(s.reshape(b, -1))
             new_conv.append(c.reshape(b, -1))
         return h, (torch.stack(new_ssm), torch.stack(new_conv))
