@@ -300,16 +300,15 @@ class LocoEnv(VecEnv):
         self.action_hist = torch.where(m[:, :, None], torch.zeros_like(self.action_hist), self.action_hist)
         self._reset_mask_pending = mask
 
+    def _uniform(self, lo_hi: tuple[float, float], *shape: int) -> torch.Tensor:
+        lo, hi = lo_hi
+        return lo + (hi - lo) * torch.rand(*shape, device=self.device, generator=self.gen)
+
     def _sample_obstacles(self, mask: torch.Tensor) -> None:
         k = self.sim.num_obstacles
         if k == 0:
             return
-        oc, n, dev, g = self.cfg.obstacles, self.num_envs, self.device, self.gen
-
-        def u(lo_hi, *shape):
-            lo, hi = lo_hi
-            return lo + (hi - lo) * torch.rand(*shape, device=dev, generator=g)
-
+        oc, n, dev, g, u = self.cfg.obstacles, self.num_envs, self.device, self.gen, self._uniform
         n_active = round(self.obstacle_density * k)
         rank = torch.argsort(torch.rand(n, k, device=dev, generator=g), dim=1).argsort(dim=1)
         active = rank < n_active
@@ -353,13 +352,9 @@ class LocoEnv(VecEnv):
         self.sim.notify_shapes()
 
     def _sample_physics(self, mask: torch.Tensor) -> None:
-        dr, n, dev, g, r = self.cfg.domain_rand, self.num_envs, self.device, self.gen, self.robot
+        dr, n, r, u = self.cfg.domain_rand, self.num_envs, self.robot, self._uniform
         if not dr.enabled:
             return
-
-        def u(lo_hi, *shape):
-            lo, hi = lo_hi
-            return lo + (hi - lo) * torch.rand(*shape, device=dev, generator=g)
 
         b = self.sim.bodies_per_world
         sel = lambda new, old: torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)  # noqa: E731

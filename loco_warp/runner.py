@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import os
 
-from .cli import UserError, apply_override, check_state_dict, get_task_or_fail
+from .cli import (
+    UserError, apply_override, check_state_dict, get_task_or_fail, latest_checkpoint, load_checkpoint,
+    resolve_checkpoint, run_config_of,
+)
 from .config import to_dict
 
 
@@ -101,3 +104,15 @@ def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
             f"checkpoint '{path}' was trained with observations {run_cfg['obs_shapes']} and "
             f"{run_cfg.get('num_actions')} actions; task '{env.cfg.task}' has {here} and {env.num_actions}"
         )
+
+
+def find_trained_policy(args, task_name: str, train_cfg):
+    """Checkpoint of ``--checkpoint`` (file or run folder) or the newest run of the task; the policy settings
+    saved beside it replace the task's defaults. Returns (path, checkpoint dict, saved run config or None)."""
+    path = resolve_checkpoint(args.checkpoint) if args.checkpoint else latest_checkpoint(args.log_root, task_name)
+    ckpt = load_checkpoint(path)
+    run_cfg = run_config_of(path)
+    if run_cfg:
+        train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
+        train_cfg.policy_kwargs = run_cfg.get("train", {}).get("policy_kwargs", {}) or {}
+    return path, ckpt, run_cfg

@@ -10,10 +10,10 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from loco_warp.cli import (  # noqa: E402
-    UserError, latest_checkpoint, load_checkpoint, make_parser, resolve_checkpoint, run_config_of, run_main,
+from loco_warp.cli import UserError, make_parser, run_main  # noqa: E402
+from loco_warp.runner import (  # noqa: E402
+    build_configs, find_trained_policy, load_into_runner, make_env, make_runner,
 )
-from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner  # noqa: E402
 
 
 def main() -> None:
@@ -24,12 +24,7 @@ def main() -> None:
     args = p.parse_args()
     args.num_envs = 1
     spec, env_cfg, train_cfg = build_configs(args, play=True)
-    path = resolve_checkpoint(args.checkpoint) if args.checkpoint else latest_checkpoint(args.log_root, spec.name)
-    ckpt = load_checkpoint(path)
-    run_cfg = run_config_of(path)
-    if run_cfg:
-        train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
-        train_cfg.policy_kwargs = run_cfg.get("train", {}).get("policy_kwargs", {}) or {}
+    path, ckpt, run_cfg = find_trained_policy(args, spec.name, train_cfg)
     env_cfg.camera.enabled = False  # only the observation shapes are needed
     env = make_env(env_cfg)
     runner, _ = make_runner(env, train_cfg, log_dir=None)

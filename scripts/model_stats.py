@@ -213,7 +213,7 @@ def _ppo_update(actor, critic, n, t, dev, args):
     g = torch.Generator(device=dev).manual_seed(0)
     with torch.inference_mode():
         for _ in range(t):
-            actions = alg.act(obs)
+            alg.act(obs)
             rewards = torch.randn(n, device=dev)
             dones = torch.rand(n, device=dev, generator=g) < 0.02
             alg.process_env_step(obs, rewards, dones, {"time_outs": torch.zeros(n, dtype=torch.bool, device=dev)})

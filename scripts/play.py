@@ -15,10 +15,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
-from loco_warp.cli import (  # noqa: E402
-    latest_checkpoint, load_checkpoint, make_parser, positive_int, resolve_checkpoint, run_config_of, run_main,
+from loco_warp.cli import make_parser, positive_int, run_main  # noqa: E402
+from loco_warp.runner import (  # noqa: E402
+    build_configs, check_obs_compatible, find_trained_policy, load_into_runner, make_env, make_runner,
 )
-from loco_warp.runner import build_configs, check_obs_compatible, load_into_runner, make_env, make_runner  # noqa: E402
 
 
 def main() -> None:
@@ -32,12 +32,7 @@ def main() -> None:
         args.num_envs = 16
 
     spec, env_cfg, train_cfg = build_configs(args, play=True)
-    path = resolve_checkpoint(args.checkpoint) if args.checkpoint else latest_checkpoint(args.log_root, spec.name)
-    ckpt = load_checkpoint(path)
-    run_cfg = run_config_of(path)
-    if run_cfg:
-        train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
-        train_cfg.policy_kwargs = run_cfg.get("train", {}).get("policy_kwargs", {}) or {}
+    path, ckpt, run_cfg = find_trained_policy(args, spec.name, train_cfg)
 
     env = make_env(env_cfg)
     check_obs_compatible(path, run_cfg, env)

@@ -6,7 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from loco_warp.models import TokenModel, model_cfgs
+from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone
 from loco_warp.models.scan import ChunkedScan, WarpScan, scan_reference
