@@ -53,11 +53,13 @@ def make_env(env_cfg):
 
 
 def configure_torch() -> None:
-    """TF32 matmuls/convolutions on Ampere+ GPUs (float32 storage, ~3x faster GEMMs; PPO does not notice)."""
+    """TF32 matmuls/convolutions on Ampere+ GPUs (float32 storage, ~3x faster GEMMs; PPO does not notice), and
+    flush-to-zero on the CPU (the scan's decays exp(Delta * A) underflow towards denormals)."""
     import torch
 
     torch.backends.cuda.matmul.allow_tf32 = True
     torch.backends.cudnn.allow_tf32 = True
+    torch.set_flush_denormal(True)
 
 
 def make_runner(env, train_cfg, log_dir: str | None, run_name: str = ""):

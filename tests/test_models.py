@@ -222,3 +222,12 @@ def test_activation_checkpointing_gives_the_same_gradients():
         grads.append(torch.autograd.grad(y.square().sum(), [x, *net.parameters()]))
     for a, b in zip(*grads, strict=True):
         assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_uint8_depth_is_scaled_like_float_depth():
+    m = _model("concat").eval()
+    obs = _obs(2)
+    q = (obs["depth"] * 255).round().to(torch.uint8)
+    as_float = TensorDict({"proprio": obs["proprio"], "depth": q.float() / 255.0}, batch_size=[2])
+    as_uint8 = TensorDict({"proprio": obs["proprio"], "depth": q}, batch_size=[2])
+    assert torch.allclose(m(as_float), m(as_uint8), atol=1e-6)

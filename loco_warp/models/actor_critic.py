@@ -208,7 +208,8 @@ class TokenModel(nn.Module):
             p, dep = self._inputs(obs, 2)
             tok = self._tokens(p, dep).view(t, b, self.seq_len, self.d_model)
             seq = tok.transpose(0, 1).reshape(b, t * self.seq_len, self.d_model)
-            out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers)
+            # Layer checkpointing is for GPU memory; on the CPU it would only add ~20% recompute.
+            out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers and seq.is_cuda)
             out = out.view(b, t, self.seq_len, self.d_model).transpose(0, 1).reshape(t * b, self.seq_len, -1)
             y = self.head(self._pool(out)).view(t, b, -1)
             y = unpad_trajectories(y, masks)
