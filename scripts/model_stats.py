@@ -188,12 +188,13 @@ def _scan_bench(model, b, t, dev):
             out[f"scan_fwd_ms_{label}"] = _timed(lambda: selective_scan(*xs), dev, 3)
         if label == "train":
             req = [x.clone().requires_grad_() for x in xs]
+            for impl in ("warp", "warp_chunked_bwd") if dev.startswith("cuda") else ("chunked",):
 
-            def fwd_bwd():
-                y, h = selective_scan(*req)
-                torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
+                def fwd_bwd(impl=impl):
+                    y, h = selective_scan(*req, impl=impl)
+                    torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 
-            out["scan_fwd_bwd_ms_train"] = _timed(fwd_bwd, dev, 3)
+                out[f"scan_fwd_bwd_ms_train_{impl}"] = _timed(fwd_bwd, dev, 3)
     return out
 
 

@@ -15,6 +15,8 @@
   the backward recomputes one chunk at a time. Never materializes ``[Bt, L, E, N]``.
 * :class:`WarpScan` -- the same algorithm as fused Warp kernels (one thread per (batch, channel), the
   state in registers, chunk checkpoints, recompute in backward); runs on CUDA and on the Warp CPU device.
+  :class:`WarpScanChunkedBackward` (``impl="warp_chunked_bwd"``) replaces the backward's dB/dC atomics by
+  per-chunk partial sums (experimental).
 
 :func:`selective_scan` picks WarpScan on CUDA when ``N == 16`` (the compiled state width), else ChunkedScan.
 """
@@ -235,6 +237,84 @@ def _scan_bwd_kernel(
     gbias_part[b, e] = gbias_acc
 
 
+@wp.kernel(enable_backward=False)
+def _scan_bwd_chunk_kernel(
+    u: wp.array3d[wp.float32],
+    dt: wp.array3d[wp.float32],
+    dt_bias: wp.array[wp.float32],
+    A: wp.array2d[wp.float32],
+    Bm: wp.array3d[wp.float32],
+    Cm: wp.array3d[wp.float32],
+    D: wp.array[wp.float32],
+    h_ck: wp.array4d[wp.float32],
+    gy: wp.array3d[wp.float32],
+    c: int,
+    t0: int,
+    t1: int,
+    scratch: wp.array4d[wp.float32],
+    gh: wp.array3d[wp.float32],
+    gu: wp.array3d[wp.float32],
+    gdt: wp.array3d[wp.float32],
+    gB_part: wp.array4d[wp.float32],
+    gC_part: wp.array4d[wp.float32],
+    gA_part: wp.array3d[wp.float32],
+    gD_part: wp.array2d[wp.float32],
+    gbias_part: wp.array2d[wp.float32],
+):
+    """One chunk of the backward sweep, for every (batch, channel). Writes the per-channel contributions to
+    dB and dC into ``g*_part[b, t - t0, e, n]`` (summed over channels by the caller) instead of atomics."""
+    b, e = wp.tid()
+    a = _vec()
+    g = _vec()
+    h = _vec()
+    for n in range(N_STATE):
+        a[n] = A[e, n]
+        g[n] = gh[b, e, n]
+        h[n] = h_ck[b, c, e, n]
+    bias = dt_bias[e]
+    d_skip = D[e]
+    for t in range(t0, t1):
+        x = u[b, t, e]
+        d = _softplus(dt[b, t, e] + bias)
+        for n in range(N_STATE):
+            h[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+            scratch[b, t - t0, e, n] = h[n]
+    gd_acc = float(0.0)
+    gbias_acc = float(0.0)
+    for tt in range(t1 - t0):
+        t = t1 - 1 - tt
+        x = u[b, t, e]
+        pre = dt[b, t, e] + bias
+        d = _softplus(pre)
+        g_y = gy[b, t, e]
+        gd_acc += g_y * x
+        gx = g_y * d_skip
+        gdelta = float(0.0)
+        for n in range(N_STATE):
+            h_prev = float(0.0)
+            if t > t0:
+                h_prev = scratch[b, t - t0 - 1, e, n]
+            else:
+                h_prev = h_ck[b, c, e, n]
+            b_n = Bm[b, t, n]
+            g_h = g[n] + g_y * Cm[b, t, n]
+            gC_part[b, t - t0, e, n] = g_y * scratch[b, t - t0, e, n]
+            gB_part[b, t - t0, e, n] = g_h * d * x
+            da = wp.exp(d * a[n])
+            gdelta += g_h * (a[n] * da * h_prev + x * b_n)
+            gx += g_h * d * b_n
+            gA_part[b, e, n] += g_h * da * d * h_prev
+            g[n] = g_h * da
+        g_pre = gdelta / (1.0 + wp.exp(-pre))
+        gdt[b, t, e] = g_pre
+        gbias_acc += g_pre
+        gu[b, t, e] = gx
+    for n in range(N_STATE):
+        gh[b, e, n] = g[n]
+    gD_part[b, e] += gd_acc
+    gbias_part[b, e] += gbias_acc
+
+
 def _launch(kernel, dim, inputs, device):
     with wp.ScopedDevice(device):
         stream = wp.stream_from_torch(torch.cuda.current_stream()) if device.startswith("cuda") else None
@@ -297,13 +377,45 @@ class WarpScan(torch.autograd.Function):
         return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh0
 
 
+class WarpScanChunkedBackward(WarpScan):
+    """WarpScan whose backward runs one kernel launch per chunk and sums dB/dC over channels with torch
+    instead of 256-way atomics (an experiment: correct on the CPU tests, not yet timed on a GPU)."""
+
+    @staticmethod
+    def backward(ctx, gy, gh_last):
+        u, dt, dt_bias, A, B, C, D, h_ck = ctx.saved_tensors
+        bt, L, e = u.shape
+        dev = _warp_device(u)
+        gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
+        gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
+              else gh_last.detach().contiguous().float().clone())
+        scratch = torch.empty(bt, CHUNK, e, N_STATE, device=u.device)
+        gB_part = torch.empty(bt, CHUNK, e, N_STATE, device=u.device)
+        gC_part = torch.empty_like(gB_part)
+        gu, gdt = torch.empty_like(u), torch.empty_like(dt)
+        gB, gC = torch.empty_like(B), torch.empty_like(C)
+        gA_part = torch.zeros(bt, e, N_STATE, device=u.device)
+        gD_part = torch.zeros(bt, e, device=u.device)
+        gbias_part = torch.zeros(bt, e, device=u.device)
+        ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy)]
+        outs = [wp.from_torch(x) for x in (scratch, gh, gu, gdt, gB_part, gC_part, gA_part, gD_part, gbias_part)]
+        for c in range((L + CHUNK - 1) // CHUNK - 1, -1, -1):
+            t0, t1 = c * CHUNK, min(L, (c + 1) * CHUNK)
+            _launch(_scan_bwd_chunk_kernel, (bt, e), [*ins, c, t0, t1, *outs], dev)
+            gB[:, t0:t1] = gB_part[:, : t1 - t0].sum(dim=2)
+            gC[:, t0:t1] = gC_part[:, : t1 - t0].sum(dim=2)
+        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
+
+
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto"):
-    """Dispatch: ``impl`` in {"auto", "warp", "chunked", "reference"}."""
+    """Dispatch: ``impl`` in {"auto", "warp", "warp_chunked_bwd", "chunked", "reference"}."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "warp":
         return WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+    if impl == "warp_chunked_bwd":
+        return WarpScanChunkedBackward.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "chunked":
         return ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "reference":
