@@ -114,6 +114,11 @@ class LocoEnv(VecEnv):
             self.tile_row = torch.randint(0, min(hi, self.terrain.num_rows - 1) + 1, (n,), device=dev,
                                           generator=self.gen)
         self._fk_mask = wp.from_torch(self.sim.reset_mask[:n], dtype=wp.bool)
+        # Constants used every step, made once (a per-step torch.tensor() would copy host -> device each time).
+        self._world_up = torch.tensor([[0.0, 0.0, 1.0]], device=dev).expand(n, 3)
+        oc = cfg.obstacles
+        self._course_lo = torch.tensor([oc.x_range[0], oc.y_range[0]], device=dev)
+        self._course_hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=dev)
         self.extras: dict = {"log": {}}
         self._reset_envs(torch.ones(n, dtype=torch.bool, device=dev))
         self._obs = self._compute_observations()
@@ -192,7 +197,7 @@ class LocoEnv(VecEnv):
         bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | (self.sim.overflow != 0)
         bad |= (q[:, :3].abs() > 1e4).any(dim=1) | (qd.abs() > 1e3).any(dim=1)
         quat = torch.nan_to_num(self.base_quat)
-        up = quat_rotate(quat, torch.tensor([[0.0, 0.0, 1.0]], device=self.device).expand(self.num_envs, 3))
+        up = quat_rotate(quat, self._world_up)
         tilt = torch.acos(up[:, 2].clamp(-1.0, 1.0))
         height = self.base_pos[:, 2] - self.terrain.height_at(self.base_pos[:, :2])
         obstacle_f, ground_f = self.sim.contact_forces()
@@ -335,11 +340,9 @@ class LocoEnv(VecEnv):
 
     def _move_obstacles(self) -> None:
         """Advance moving obstacles by one control step; they bounce off the borders of the course."""
-        oc = self.cfg.obstacles
         xform, half = self.sim.obstacle_state()
         rel = xform[..., :2] - self.origin[:, None, :2] + self.obstacle_vel * self.control_dt
-        lo = torch.tensor([oc.x_range[0], oc.y_range[0]], device=self.device)
-        hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=self.device)
+        lo, hi = self._course_lo, self._course_hi
         out = (rel < lo) | (rel > hi)
         self.obstacle_vel = torch.where(out, -self.obstacle_vel, self.obstacle_vel)
         rel = torch.minimum(torch.maximum(rel, lo), hi)

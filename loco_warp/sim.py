@@ -172,7 +172,6 @@ class Simulation:
         self._reset_mask_wp = wp.from_torch(self.reset_mask, dtype=wp.bool)
 
         # DR targets: per-dof gains/limits and per-body inertial properties, as [N, ...] views.
-        self.dof_ke = wp.to_torch(model.joint_target_ke).view(n, -1)[:, self.qd_idx]
         self._dof_ke_full = wp.to_torch(model.joint_target_ke).view(n, -1)
         self._dof_kd_full = wp.to_torch(model.joint_target_kd).view(n, -1)
         self._effort_full = wp.to_torch(model.joint_effort_limit).view(n, -1)
@@ -202,7 +201,7 @@ class Simulation:
         self._step_physics()  # first call JIT-compiles kernels; capture afterwards
         self.joint_q[:] = self.default_joint_q
         self.joint_qd.zero_()
-        if sc.use_graph and (wp.get_device(device).is_cuda or wp.get_device(device).is_cpu):
+        if sc.use_graph:  # CUDA graph on GPU; Warp >= 1.19 also captures on the CPU
             with wp.ScopedCapture(device=device) as capture:
                 self._step_physics()
             self.graph = capture.graph

@@ -134,3 +134,14 @@ def test_snapshot_writes_pictures(tmp_path):
         im = Image.open(tmp_path / name)
         assert im.size[0] > 64 and len(set(im.getdata())) > 10, name  # not blank
     assert "obstacle_" in (tmp_path / "scene.usda").read_text()
+
+
+def test_resume_from_checkpoint_continues_in_a_new_run(trained):
+    run_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu",
+            "--log_root", str(trained), "--checkpoint", run_dir, "--run_name", "resumed", *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resumed from" in r.stdout
+    resumed = glob.glob(str(trained / "thin_obstacle" / "*_resumed"))
+    assert len(resumed) == 1 and glob.glob(os.path.join(resumed[0], "model_*.pt"))
+    assert sorted(glob.glob(os.path.join(run_dir, "model_*.pt")))  # the source run is left as it was
