@@ -396,7 +396,8 @@ class LocoEnv(VecEnv):
         self.action_hist = torch.cat([self.actions[:, None], self.action_hist[:, :-1]], dim=1)
 
         depth = self.sim.render_depth() if cc.enabled else self.sim.depth
-        frame = (torch.nan_to_num(depth, cc.max_range).clamp(0.0, cc.max_range) / cc.max_range).clone()
+        # A new tensor (never the sensor buffer itself), so the in-place salt noise below is safe.
+        frame = torch.nan_to_num(depth, cc.max_range).clamp(0.0, cc.max_range) / cc.max_range
         # Salt noise: per frame K ~ U{salt_min..salt_max} random pixels read max range.
         hw = cc.height * cc.width
         k = torch.randint(cc.salt_min, cc.salt_max + 1, (n, 1), device=dev, generator=self.gen)
