@@ -34,6 +34,8 @@ def build_configs(args, play: bool = False):
     for assignment in getattr(args, "set", []) or []:
         apply_override({"env": env_cfg, "train": train_cfg}, assignment)
     env_cfg.steps_per_iteration = train_cfg.num_steps_per_env
+    if not 0.0 < train_cfg.torch_memory_fraction <= 1.0:
+        raise UserError(f"train.torch_memory_fraction must be in (0, 1], got {train_cfg.torch_memory_fraction}")
     return spec, env_cfg, train_cfg
 
 
@@ -65,8 +67,14 @@ def configure_torch() -> None:
 def make_runner(env, train_cfg, log_dir: str | None, run_name: str = ""):
     from rsl_rl.runners import OnPolicyRunner
 
+    import torch
+
     configure_torch()
     from .train_cfg import to_rsl_rl
+
+    frac = train_cfg.torch_memory_fraction
+    if str(env.device).startswith("cuda") and frac < 1.0:
+        torch.cuda.set_per_process_memory_fraction(frac, torch.device(env.device))
 
     rsl_cfg = to_rsl_rl(train_cfg, env.num_envs, run_name)
     runner = OnPolicyRunner(env, rsl_cfg, log_dir=log_dir, device=env.device)

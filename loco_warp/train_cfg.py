@@ -56,6 +56,11 @@ class TrainCfg:
     """Start with random episode lengths so time-outs are spread out."""
     logger: str = "tensorboard"
     """rsl-rl log writer."""
+    torch_memory_fraction: float = 0.9
+    """Share of the GPU's memory PyTorch may keep (``torch.cuda.set_per_process_memory_fraction``), in (0, 1].
+    The rest stays free for the temporaries Warp's captured simulation graphs allocate at every launch: without
+    the cap, the caching allocator keeps what a large PPO update took and the next graph launch runs out of
+    memory (seen with 24576-sample mini-batches at 4096 envs on an 80 GB H100, heightfield tasks)."""
     ppo: PPOCfg = field(default_factory=PPOCfg)
     """PPO hyper-parameters."""
 

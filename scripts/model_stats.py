@@ -35,8 +35,9 @@ def _obs(n, device, t=None):
                        "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
 
 
-def _build(policy, tokens, n, device):
-    actor_cfg, critic_cfg = model_cfgs(policy, num_tokens=tokens)
+def _build(policy, tokens, n, device, scan_impl="auto"):
+    kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
+    actor_cfg, critic_cfg = model_cfgs(policy, num_tokens=tokens, **kw)
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
     obs = _obs(n, device)
     cls, cfg = resolve_class(actor_cfg)
@@ -99,14 +100,16 @@ def main() -> None:
     p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
     p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
     p.add_argument("--profile", action="store_true", help="print the top CUDA kernels of rollout and training")
+    p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "warp_chunked_bwd", "chunked"],
+                   help="selective-scan implementation of the Mamba layers")
     args = p.parse_args()
     configure_torch()
     if args.policy not in POLICIES:
         raise UserError(f"unknown policy '{args.policy}'; available: {', '.join(POLICIES)}")
     dev = args.device
     n = args.num_envs
-    actor, critic = _build(args.policy, args.tokens, n, dev)
-    report = {"policy": args.policy, "tokens": args.tokens, "device": torch.cuda.get_device_name(dev)
+    actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl)
+    report = {"policy": args.policy, "tokens": args.tokens, "scan_impl": args.scan_impl, "device": torch.cuda.get_device_name(dev)
               if dev.startswith("cuda") else "cpu"}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())

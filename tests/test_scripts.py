@@ -101,6 +101,7 @@ def test_incompatible_checkpoint(trained, tmp_path):
 def test_bad_override_and_device():
     _one_line_error(run("train.py", "--set", "env.no_such_field=3"), "no_such_field")
     _one_line_error(run("train.py", "--device", "tpu7", "--num_envs", "1"), "tpu7")
+    _one_line_error(run("train.py", "--set", "train.torch_memory_fraction=1.5"), "torch_memory_fraction", "1.5")
 
 
 def test_log_dir_with_checkpoints_is_not_overwritten(trained):

@@ -16,7 +16,7 @@
 * :class:`WarpScan` -- the same algorithm as fused Warp kernels (one thread per (batch, channel), the
   state in registers, chunk checkpoints, recompute in backward); runs on CUDA and on the Warp CPU device.
   :class:`WarpScanChunkedBackward` (``impl="warp_chunked_bwd"``) replaces the backward's dB/dC atomics by
-  per-chunk partial sums (experimental).
+  coalesced per-chunk partials reduced with torch.
 
 :func:`selective_scan` picks WarpScan on CUDA when ``N == 16`` (the compiled state width), else ChunkedScan.
 """
@@ -251,26 +251,31 @@ def _scan_bwd_chunk_kernel(
     c: int,
     t0: int,
     t1: int,
-    scratch: wp.array4d[wp.float32],
+    hs: wp.array4d[wp.float32],
     gh: wp.array3d[wp.float32],
     gu: wp.array3d[wp.float32],
     gdt: wp.array3d[wp.float32],
     gB_part: wp.array4d[wp.float32],
-    gC_part: wp.array4d[wp.float32],
     gA_part: wp.array3d[wp.float32],
     gD_part: wp.array2d[wp.float32],
     gbias_part: wp.array2d[wp.float32],
 ):
-    """One chunk of the backward sweep, for every (batch, channel). Writes the per-channel contributions to
-    dB and dC into ``g*_part[b, t - t0, e, n]`` (summed over channels by the caller) instead of atomics."""
+    """One chunk [t0, t1) of the backward sweep, for every (batch, channel).
+
+    Writes the chunk's states ``hs[b, t - t0, n, e]`` (the caller forms dC from them) and the per-channel
+    terms of dB ``gB_part[b, t - t0, n, e]`` (summed over channels by the caller): channel-last, so the
+    threads of a warp (consecutive channels) write consecutive addresses, and no atomics. ``gh`` carries the
+    state adjoint from chunk to chunk; ``gA_part``, ``gD_part`` and ``gbias_part`` accumulate over chunks."""
     b, e = wp.tid()
     a = _vec()
     g = _vec()
     h = _vec()
+    ga = _vec()
     for n in range(N_STATE):
         a[n] = A[e, n]
         g[n] = gh[b, e, n]
         h[n] = h_ck[b, c, e, n]
+        ga[n] = gA_part[b, e, n]
     bias = dt_bias[e]
     d_skip = D[e]
     for t in range(t0, t1):
@@ -278,7 +283,7 @@ def _scan_bwd_chunk_kernel(
         d = _softplus(dt[b, t, e] + bias)
         for n in range(N_STATE):
             h[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
-            scratch[b, t - t0, e, n] = h[n]
+            hs[b, t - t0, n, e] = h[n]
     gd_acc = float(0.0)
     gbias_acc = float(0.0)
     for tt in range(t1 - t0):
@@ -293,17 +298,16 @@ def _scan_bwd_chunk_kernel(
         for n in range(N_STATE):
             h_prev = float(0.0)
             if t > t0:
-                h_prev = scratch[b, t - t0 - 1, e, n]
+                h_prev = hs[b, t - t0 - 1, n, e]
             else:
                 h_prev = h_ck[b, c, e, n]
             b_n = Bm[b, t, n]
             g_h = g[n] + g_y * Cm[b, t, n]
-            gC_part[b, t - t0, e, n] = g_y * scratch[b, t - t0, e, n]
-            gB_part[b, t - t0, e, n] = g_h * d * x
+            gB_part[b, t - t0, n, e] = g_h * d * x
             da = wp.exp(d * a[n])
             gdelta += g_h * (a[n] * da * h_prev + x * b_n)
             gx += g_h * d * b_n
-            gA_part[b, e, n] += g_h * da * d * h_prev
+            ga[n] += g_h * da * d * h_prev
             g[n] = g_h * da
         g_pre = gdelta / (1.0 + wp.exp(-pre))
         gdt[b, t, e] = g_pre
@@ -311,6 +315,7 @@ def _scan_bwd_chunk_kernel(
         gu[b, t, e] = gx
     for n in range(N_STATE):
         gh[b, e, n] = g[n]
+        gA_part[b, e, n] = ga[n]
     gD_part[b, e] += gd_acc
     gbias_part[b, e] += gbias_acc
 
@@ -378,8 +383,8 @@ class WarpScan(torch.autograd.Function):
 
 
 class WarpScanChunkedBackward(WarpScan):
-    """WarpScan whose backward runs one kernel launch per chunk and sums dB/dC over channels with torch
-    instead of 256-way atomics (an experiment: correct on the CPU tests, not yet timed on a GPU)."""
+    """WarpScan whose backward runs one kernel per chunk and reduces dB/dC over channels with torch
+    (coalesced channel-last partials) instead of the 256-way atomics of :class:`WarpScan`."""
 
     @staticmethod
     def backward(ctx, gy, gh_last):
@@ -389,21 +394,21 @@ class WarpScanChunkedBackward(WarpScan):
         gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
         gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
               else gh_last.detach().contiguous().float().clone())
-        scratch = torch.empty(bt, CHUNK, e, N_STATE, device=u.device)
-        gB_part = torch.empty(bt, CHUNK, e, N_STATE, device=u.device)
-        gC_part = torch.empty_like(gB_part)
+        hs = torch.empty(bt, CHUNK, N_STATE, e, device=u.device)
+        gB_part = torch.empty_like(hs)
         gu, gdt = torch.empty_like(u), torch.empty_like(dt)
         gB, gC = torch.empty_like(B), torch.empty_like(C)
         gA_part = torch.zeros(bt, e, N_STATE, device=u.device)
         gD_part = torch.zeros(bt, e, device=u.device)
         gbias_part = torch.zeros(bt, e, device=u.device)
         ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy)]
-        outs = [wp.from_torch(x) for x in (scratch, gh, gu, gdt, gB_part, gC_part, gA_part, gD_part, gbias_part)]
+        outs = [wp.from_torch(x) for x in (hs, gh, gu, gdt, gB_part, gA_part, gD_part, gbias_part)]
         for c in range((L + CHUNK - 1) // CHUNK - 1, -1, -1):
             t0, t1 = c * CHUNK, min(L, (c + 1) * CHUNK)
+            k = t1 - t0
             _launch(_scan_bwd_chunk_kernel, (bt, e), [*ins, c, t0, t1, *outs], dev)
-            gB[:, t0:t1] = gB_part[:, : t1 - t0].sum(dim=2)
-            gC[:, t0:t1] = gC_part[:, : t1 - t0].sum(dim=2)
+            gB[:, t0:t1] = gB_part[:, :k].sum(-1)
+            gC[:, t0:t1] = torch.einsum("bte,btne->btn", gy[:, t0:t1], hs[:, :k])  # dC_t = sum_e dy_t,e h_t,e
         return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
 
 
