@@ -56,11 +56,12 @@ class TrainCfg:
     """Start with random episode lengths so time-outs are spread out."""
     logger: str = "tensorboard"
     """rsl-rl log writer."""
-    torch_memory_fraction: float = 0.9
-    """Share of the GPU's memory PyTorch may keep (``torch.cuda.set_per_process_memory_fraction``), in (0, 1].
-    The rest stays free for the temporaries Warp's captured simulation graphs allocate at every launch: without
-    the cap, the caching allocator keeps what a large PPO update took and the next graph launch runs out of
-    memory (seen with 24576-sample mini-batches at 4096 envs on an 80 GB H100, heightfield tasks)."""
+    torch_memory_fraction: float = 1.0
+    """Share of the GPU's memory PyTorch may keep (``torch.cuda.set_per_process_memory_fraction``), in (0, 1];
+    1.0 = no cap. A cap leaves room for the temporaries Warp's captured simulation graphs allocate at every
+    launch. Measured on an 80 GB H100, rugged task, 4096 envs, Mamba, 24576-sample mini-batches: uncapped or
+    0.9, the first graph launch after the PPO update runs out of memory; 0.75 trains, but the update takes
+    ~2x longer (the allocator frees and re-allocates under the cap). 12288-sample mini-batches need no cap."""
     ppo: PPOCfg = field(default_factory=PPOCfg)
     """PPO hyper-parameters."""
 

@@ -100,7 +100,7 @@ def main() -> None:
     p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
     p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
     p.add_argument("--profile", action="store_true", help="print the top CUDA kernels of rollout and training")
-    p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "warp_chunked_bwd", "chunked"],
+    p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "chunked"],
                    help="selective-scan implementation of the Mamba layers")
     args = p.parse_args()
     configure_torch()
@@ -191,7 +191,7 @@ def _scan_bench(model, b, t, dev):
             out[f"scan_fwd_ms_{label}"] = _timed(lambda: selective_scan(*xs), dev, 3)
         if label == "train":
             req = [x.clone().requires_grad_() for x in xs]
-            for impl in ("warp", "warp_chunked_bwd") if dev.startswith("cuda") else ("chunked",):
+            for impl in ("warp",) if dev.startswith("cuda") else ("chunked",):
 
                 def fwd_bwd(impl=impl):
                     y, h = selective_scan(*req, impl=impl)

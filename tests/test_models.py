@@ -9,7 +9,7 @@ from tensordict import TensorDict
 from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone
-from loco_warp.models.scan import ChunkedScan, WarpScan, WarpScanChunkedBackward, scan_reference
+from loco_warp.models.scan import ChunkedScan, WarpScan, scan_reference
 from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import resolve_class
 
@@ -23,8 +23,7 @@ def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
     return [u, dt, bias, A, B, C, f(E), f(bt, E, N)]
 
 
-@pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply, WarpScanChunkedBackward.apply],
-                         ids=["chunked", "warp", "warp_chunked_bwd"])
+@pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply], ids=["chunked", "warp"])
 @pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65)])
 def test_fast_scans_match_float64_reference(impl, bias_shift, L):
     ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=bias_shift)]
@@ -41,7 +40,7 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "warp", "warp_chunked_bwd"])
+@pytest.mark.parametrize("scan_impl", ["chunked", "warp"])
 def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
     torch.manual_seed(0)
     net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)
@@ -200,7 +199,9 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
-def test_cuda_warp_scan_matches_reference():
+def test_cuda_warp_scan_matches_reference(monkeypatch):
+    # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     ref = [x.requires_grad_() for x in _scan_inputs(bt=5, L=130, E=64, bias_shift=1.0)]
     y, h = scan_reference(*ref)
     gy, gh = torch.randn_like(y), torch.randn_like(h)

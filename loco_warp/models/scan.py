@@ -14,9 +14,10 @@
 * :class:`ChunkedScan` -- memory-lean autograd.Function: the forward keeps only the states at chunk starts,
   the backward recomputes one chunk at a time. Never materializes ``[Bt, L, E, N]``.
 * :class:`WarpScan` -- the same algorithm as fused Warp kernels (one thread per (batch, channel), the
-  state in registers, chunk checkpoints, recompute in backward); runs on CUDA and on the Warp CPU device.
-  :class:`WarpScanChunkedBackward` (``impl="warp_chunked_bwd"``) replaces the backward's dB/dC atomics by
-  coalesced per-chunk partials reduced with torch.
+  state in registers, chunk checkpoints); the backward runs one kernel per chunk that recomputes the chunk's
+  states and writes the per-channel terms of dB and the states channel-last (coalesced), and torch reduces
+  them over channels to dB and dC. Runs on CUDA and on the Warp CPU device. (A single-launch backward with
+  256-way atomics on dB/dC was 2.3x slower on an H100: 172.5 vs 73.5 ms, 512 x 1560 tokens.)
 
 :func:`selective_scan` picks WarpScan on CUDA when ``N == 16`` (the compiled state width), else ChunkedScan.
 """
@@ -150,94 +151,6 @@ def _scan_fwd_kernel(
 
 
 @wp.kernel(enable_backward=False)
-def _scan_bwd_kernel(
-    u: wp.array3d[wp.float32],
-    dt: wp.array3d[wp.float32],
-    dt_bias: wp.array[wp.float32],
-    A: wp.array2d[wp.float32],
-    Bm: wp.array3d[wp.float32],
-    Cm: wp.array3d[wp.float32],
-    D: wp.array[wp.float32],
-    h_ck: wp.array4d[wp.float32],
-    gy: wp.array3d[wp.float32],
-    gh_last: wp.array3d[wp.float32],
-    chunk: int,
-    scratch: wp.array4d[wp.float32],
-    gu: wp.array3d[wp.float32],
-    gdt: wp.array3d[wp.float32],
-    gB: wp.array3d[wp.float32],
-    gC: wp.array3d[wp.float32],
-    gA_part: wp.array3d[wp.float32],
-    gD_part: wp.array2d[wp.float32],
-    gbias_part: wp.array2d[wp.float32],
-    gh0: wp.array3d[wp.float32],
-):
-    b, e = wp.tid()
-    L = u.shape[1]
-    a = _vec()
-    gh = _vec()
-    ga = _vec()
-    for n in range(N_STATE):
-        a[n] = A[e, n]
-        gh[n] = gh_last[b, e, n]
-    bias = dt_bias[e]
-    d_skip = D[e]
-    gd_acc = float(0.0)
-    gbias_acc = float(0.0)
-    n_chunks = (L + chunk - 1) // chunk
-    for cc in range(n_chunks):
-        c = n_chunks - 1 - cc
-        t0 = c * chunk
-        t1 = wp.min(L, t0 + chunk)
-        # Recompute the chunk's states into scratch[b, t - t0].
-        h = _vec()
-        for n in range(N_STATE):
-            h[n] = h_ck[b, c, e, n]
-        for t in range(t0, t1):
-            x = u[b, t, e]
-            d = _softplus(dt[b, t, e] + bias)
-            for n in range(N_STATE):
-                h[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
-                scratch[b, t - t0, e, n] = h[n]
-        # Adjoint sweep backwards through the chunk.
-        for tt in range(t1 - t0):
-            t = t1 - 1 - tt
-            x = u[b, t, e]
-            pre = dt[b, t, e] + bias
-            d = _softplus(pre)
-            g_y = gy[b, t, e]
-            gd_acc += g_y * x
-            gx = g_y * d_skip
-            gdelta = float(0.0)
-            for n in range(N_STATE):
-                h_prev = float(0.0)
-                if t > t0:
-                    h_prev = scratch[b, t - t0 - 1, e, n]
-                else:
-                    h_prev = h_ck[b, c, e, n]
-                h_t = scratch[b, t - t0, e, n]
-                c_n = Cm[b, t, n]
-                b_n = Bm[b, t, n]
-                g_h = gh[n] + g_y * c_n
-                wp.atomic_add(gC, b, t, n, g_y * h_t)
-                wp.atomic_add(gB, b, t, n, g_h * d * x)
-                da = wp.exp(d * a[n])
-                gdelta += g_h * (a[n] * da * h_prev + x * b_n)
-                gx += g_h * d * b_n
-                ga[n] += g_h * da * d * h_prev
-                gh[n] = g_h * da
-            g_pre = gdelta / (1.0 + wp.exp(-pre))  # softplus' = sigmoid
-            gdt[b, t, e] = g_pre
-            gbias_acc += g_pre
-            gu[b, t, e] = gx
-    for n in range(N_STATE):
-        gh0[b, e, n] = gh[n]
-        gA_part[b, e, n] = ga[n]
-    gD_part[b, e] = gd_acc
-    gbias_part[b, e] = gbias_acc
-
-
-@wp.kernel(enable_backward=False)
 def _scan_bwd_chunk_kernel(
     u: wp.array3d[wp.float32],
     dt: wp.array3d[wp.float32],
@@ -335,7 +248,7 @@ def _warp_device(t: torch.Tensor) -> str:
 
 
 class WarpScan(torch.autograd.Function):
-    """Fused Warp scan (forward, and backward by chunk recomputation)."""
+    """Fused Warp scan (forward in one launch; backward by chunk recomputation, one launch per chunk)."""
 
     @staticmethod
     def forward(ctx, u, dt, dt_bias, A, B, C, D, h0):
@@ -364,34 +277,6 @@ class WarpScan(torch.autograd.Function):
         bt, L, e = u.shape
         dev = _warp_device(u)
         gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
-        gh_last = torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None else gh_last.detach().contiguous().float()
-        scratch = torch.empty(bt, CHUNK, e, N_STATE, device=u.device)
-        gu, gdt = torch.empty_like(u), torch.empty_like(dt)
-        gB, gC = torch.zeros_like(B), torch.zeros_like(C)
-        gA_part = torch.empty(bt, e, N_STATE, device=u.device)
-        gD_part = torch.empty(bt, e, device=u.device)
-        gbias_part = torch.empty(bt, e, device=u.device)
-        gh0 = torch.empty(bt, e, N_STATE, device=u.device)
-        arrays = [u, dt, dt_bias, A, B, C, D, h_ck, gy, gh_last]
-        outs = [scratch, gu, gdt, gB, gC, gA_part, gD_part, gbias_part, gh0]
-        _launch(
-            _scan_bwd_kernel, (bt, e),
-            [*(wp.from_torch(x) for x in arrays[:10]), CHUNK, *(wp.from_torch(x) for x in outs)],
-            dev,
-        )
-        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh0
-
-
-class WarpScanChunkedBackward(WarpScan):
-    """WarpScan whose backward runs one kernel per chunk and reduces dB/dC over channels with torch
-    (coalesced channel-last partials) instead of the 256-way atomics of :class:`WarpScan`."""
-
-    @staticmethod
-    def backward(ctx, gy, gh_last):
-        u, dt, dt_bias, A, B, C, D, h_ck = ctx.saved_tensors
-        bt, L, e = u.shape
-        dev = _warp_device(u)
-        gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
         gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
               else gh_last.detach().contiguous().float().clone())
         hs = torch.empty(bt, CHUNK, N_STATE, e, device=u.device)
@@ -413,14 +298,12 @@ class WarpScanChunkedBackward(WarpScan):
 
 
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto"):
-    """Dispatch: ``impl`` in {"auto", "warp", "warp_chunked_bwd", "chunked", "reference"}."""
+    """Dispatch: ``impl`` in {"auto", "warp", "chunked", "reference"}."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "warp":
         return WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
-    if impl == "warp_chunked_bwd":
-        return WarpScanChunkedBackward.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "chunked":
         return ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "reference":
