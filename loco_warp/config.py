@@ -7,8 +7,9 @@ fields; the resolved config is saved next to every run (:func:`to_dict`).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 
 @dataclass(kw_only=True)

@@ -22,12 +22,11 @@ from __future__ import annotations
 
 import math
 
+import newton
 import torch
 import warp as wp
-from tensordict import TensorDict
-
-import newton
 from rsl_rl.env import VecEnv
+from tensordict import TensorDict
 
 from .config import EnvCfg
 from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
@@ -205,7 +204,8 @@ class LocoEnv(VecEnv):
         self.collisions += in_contact.float()
         self.contact_steps = torch.where(in_contact, self.contact_steps + 1, torch.zeros_like(self.contact_steps))
         self.contact_start_x = torch.where(self.contact_steps == 1, self.base_pos[:, 0], self.contact_start_x)
-        stuck = (self.contact_steps >= tc.stuck_steps) & (self.base_pos[:, 0] - self.contact_start_x < tc.stuck_distance)
+        progress = self.base_pos[:, 0] - self.contact_start_x
+        stuck = (self.contact_steps >= tc.stuck_steps) & (progress < tc.stuck_distance)
         fall = (height < tc.min_base_height) | (tilt > tc.max_tilt) | (ground_f > tc.trunk_contact_force)
         self.term_fall, self.term_stuck = fall & ~bad, stuck & ~bad & ~fall
         return fall | stuck | bad, bad
@@ -360,7 +360,7 @@ class LocoEnv(VecEnv):
             return
 
         b = self.sim.bodies_per_world
-        sel = lambda new, old: torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)  # noqa: E731
+        sel = lambda new, old: torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)
         self.kp = sel(u(dr.kp, n), self.kp)
         self.kd = sel(u(dr.kd, n), self.kd)
         self.motor_friction = sel(u(dr.motor_friction, n), self.motor_friction)

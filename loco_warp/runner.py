@@ -6,8 +6,14 @@ import json
 import os
 
 from .cli import (
-    UserError, apply_override, check_state_dict, get_task_or_fail, latest_checkpoint, load_checkpoint,
-    resolve_checkpoint, run_config_of,
+    UserError,
+    apply_override,
+    check_state_dict,
+    get_task_or_fail,
+    latest_checkpoint,
+    load_checkpoint,
+    resolve_checkpoint,
+    run_config_of,
 )
 from .config import to_dict
 
@@ -65,9 +71,8 @@ def configure_torch() -> None:
 
 
 def make_runner(env, train_cfg, log_dir: str | None, run_name: str = ""):
-    from rsl_rl.runners import OnPolicyRunner
-
     import torch
+    from rsl_rl.runners import OnPolicyRunner
 
     configure_torch()
     from .train_cfg import to_rsl_rl

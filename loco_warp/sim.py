@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import math
 
+import newton
 import numpy as np
 import torch
 import warp as wp
-
-import newton
 from newton.sensors import SensorCamera, SensorContact
 
 from .config import EnvCfg
@@ -298,7 +297,8 @@ class Simulation:
             m[..., None, None], self.nominal_inertia * inertia_scale[..., None, None], self._body_inertia
         )
         rs = self.robot_shape_idx
-        self._shape_mu[rs] = torch.where(m, friction[:, None].expand_as(rs).to(self._shape_mu.dtype), self._shape_mu[rs])
+        mu = friction[:, None].expand_as(rs).to(self._shape_mu.dtype)
+        self._shape_mu[rs] = torch.where(m, mu, self._shape_mu[rs])
         flags = (
             newton.ModelFlags.BODY_INERTIAL_PROPERTIES
             | newton.ModelFlags.SHAPE_PROPERTIES

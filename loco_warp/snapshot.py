@@ -47,9 +47,8 @@ def write_snapshots(env, folder: str) -> list[str]:
 
 
 def _third_person(env, folder: str) -> str:
-    from PIL import Image
-
     from newton.sensors import SensorCamera
+    from PIL import Image
 
     sim = env.sim
     n = min(4, env.num_envs)
@@ -96,7 +95,7 @@ def _top_down(env, folder: str) -> str:
     gray = ((hmap - hmap.min()) / scale * 180 + 40).astype(np.uint8)
     rgb = np.stack([gray] * 3, -1)
     xf, half = (a[0].detach().cpu().numpy() for a in env.sim.obstacle_state())
-    for (px, py, pz, qx, qy, qz, qw), (hx, hy, _) in zip(xf, half):
+    for (px, py, pz, _qx, _qy, qz, qw), (hx, hy, _) in zip(xf, half, strict=True):
         if pz < -1.0:
             continue  # parked
         yaw = 2 * math.atan2(qz, qw)
@@ -138,7 +137,7 @@ def _usd(env, folder: str) -> str:
         plane.AddTranslateOp().Set(Gf.Vec3d(15.0, 0.0, -0.05))
         plane.AddScaleOp().Set(Gf.Vec3f(20.0, 5.0, 0.05))
     xf, half = (a[0].detach().cpu().numpy() for a in env.sim.obstacle_state())
-    for k, ((px, py, pz, qx, qy, qz, qw), (hx, hy, hz)) in enumerate(zip(xf, half)):
+    for k, ((px, py, pz, qx, qy, qz, qw), (hx, hy, hz)) in enumerate(zip(xf, half, strict=True)):
         if pz < -1.0:
             continue
         cube = UsdGeom.Cube.Define(stage, f"/scene/obstacle_{k}")

@@ -9,11 +9,10 @@ hulls). Cost at 4096 envs is independent of the env count: one heightfield of
 
 from __future__ import annotations
 
+import newton
 import numpy as np
 import torch
 import warp as wp
-
-import newton
 
 from .config import EnvCfg, TerrainCfg
 

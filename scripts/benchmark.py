@@ -16,12 +16,11 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import torch  # noqa: E402
-import warp as wp  # noqa: E402
+import torch
+import warp as wp
 
-from loco_warp.cli import make_parser, positive_int, run_main  # noqa: E402
-from loco_warp.runner import build_configs, make_env, make_runner  # noqa: E402
-
+from loco_warp.cli import make_parser, positive_int, run_main
+from loco_warp.runner import build_configs, make_env, make_runner
 
 _KEYS = {"physics": "physics", "physics+depth": "physics_depth", "env step + policy": "env_step_policy",
          "PPO iteration": "ppo_iteration"}

@@ -10,9 +10,13 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from loco_warp.cli import UserError, make_parser, run_main  # noqa: E402
-from loco_warp.runner import (  # noqa: E402
-    build_configs, find_trained_policy, load_into_runner, make_env, make_runner,
+from loco_warp.cli import UserError, make_parser, run_main
+from loco_warp.runner import (
+    build_configs,
+    find_trained_policy,
+    load_into_runner,
+    make_env,
+    make_runner,
 )
 
 

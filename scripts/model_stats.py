@@ -19,14 +19,14 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+import torch
+from rsl_rl.utils import resolve_class
+from tensordict import TensorDict
 
-from loco_warp.cli import UserError, positive_int, run_main  # noqa: E402
-from loco_warp.models import POLICIES, model_cfgs  # noqa: E402
-from loco_warp.runner import configure_torch  # noqa: E402
-from loco_warp.train_cfg import TrainCfg, to_rsl_rl  # noqa: E402
-from rsl_rl.utils import resolve_class  # noqa: E402
+from loco_warp.cli import UserError, positive_int, run_main
+from loco_warp.models import POLICIES, model_cfgs
+from loco_warp.runner import configure_torch
+from loco_warp.train_cfg import TrainCfg, to_rsl_rl
 
 
 def _obs(n, device, t=None):
@@ -109,8 +109,8 @@ def main() -> None:
     dev = args.device
     n = args.num_envs
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl)
-    report = {"policy": args.policy, "tokens": args.tokens, "scan_impl": args.scan_impl, "device": torch.cuda.get_device_name(dev)
-              if dev.startswith("cuda") else "cpu"}
+    name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
+    report = {"policy": args.policy, "tokens": args.tokens, "scan_impl": args.scan_impl, "device": name}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
     report["flops_per_step_actor"] = _flops_per_step(actor)
@@ -188,12 +188,12 @@ def _scan_bench(model, b, t, dev):
               torch.randn(bt, length, n_state, device=dev), torch.randn(bt, length, n_state, device=dev),
               layer.D.detach(), torch.zeros(bt, e, n_state, device=dev)]
         with torch.no_grad():
-            out[f"scan_fwd_ms_{label}"] = _timed(lambda: selective_scan(*xs), dev, 3)
+            out[f"scan_fwd_ms_{label}"] = _timed(lambda xs=xs: selective_scan(*xs), dev, 3)
         if label == "train":
             req = [x.clone().requires_grad_() for x in xs]
             for impl in ("warp",) if dev.startswith("cuda") else ("chunked",):
 
-                def fwd_bwd(impl=impl):
+                def fwd_bwd(impl=impl, req=req):
                     y, h = selective_scan(*req, impl=impl)
                     torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 

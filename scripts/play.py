@@ -13,11 +13,16 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import torch  # noqa: E402
+import torch
 
-from loco_warp.cli import make_parser, positive_int, run_main  # noqa: E402
-from loco_warp.runner import (  # noqa: E402
-    build_configs, check_obs_compatible, find_trained_policy, load_into_runner, make_env, make_runner,
+from loco_warp.cli import make_parser, positive_int, run_main
+from loco_warp.runner import (
+    build_configs,
+    check_obs_compatible,
+    find_trained_policy,
+    load_into_runner,
+    make_env,
+    make_runner,
 )
 
 

@@ -12,11 +12,11 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import torch  # noqa: E402
+import torch
 
-from loco_warp.cli import make_parser, positive_int, run_main  # noqa: E402
-from loco_warp.runner import build_configs, make_env  # noqa: E402
-from loco_warp.snapshot import write_snapshots  # noqa: E402
+from loco_warp.cli import make_parser, positive_int, run_main
+from loco_warp.runner import build_configs, make_env
+from loco_warp.snapshot import write_snapshots
 
 
 def main() -> None:

@@ -10,10 +10,16 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout too
 
-from loco_warp.cli import (  # noqa: E402
-    latest_checkpoint, load_checkpoint, make_parser, new_run_dir, positive_int, resolve_checkpoint, run_main,
+from loco_warp.cli import (
+    latest_checkpoint,
+    load_checkpoint,
+    make_parser,
+    new_run_dir,
+    positive_int,
+    resolve_checkpoint,
+    run_main,
 )
-from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner, save_run_config  # noqa: E402
+from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner, save_run_config
 
 
 def main() -> None:

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import torch
-
 from conftest import make_env
+
 from loco_warp.math_utils import quat_rotate
 
 

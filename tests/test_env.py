@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import torch
+from conftest import make_env
+from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from conftest import make_env
 from loco_warp.env import PROPRIO_FRAME, PROPRIO_LAYOUT
-from rsl_rl.env import VecEnv
 
 
 def test_observation_shapes_and_93d_layout(env):

@@ -4,19 +4,19 @@ from __future__ import annotations
 
 import pytest
 import torch
+from rsl_rl.storage import RolloutStorage
+from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone
 from loco_warp.models.scan import ChunkedScan, WarpScan, scan_reference
-from rsl_rl.storage import RolloutStorage
-from rsl_rl.utils import resolve_class
 
 
 def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
     g = torch.Generator().manual_seed(seed)
-    f = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    f = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)
     u, dt, B, C = f(bt, L, E), f(bt, L, E), f(bt, L, N), f(bt, L, N)
     bias = f(E) * 0.5 + bias_shift
     A = -torch.rand(E, N, generator=g, dtype=torch.float64) * 3 - 0.1
@@ -53,7 +53,7 @@ def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
         start += n
     y_steps = torch.cat(pieces, dim=1)
     assert (y_steps - y_full).abs().max() < 1e-5
-    assert all((a - b).abs().max() < 1e-5 for a, b in zip(state, s_full))
+    assert all((a - b).abs().max() < 1e-5 for a, b in zip(state, s_full, strict=True))
     g = torch.randn_like(y_full)
     (gx_full,) = torch.autograd.grad(y_full, x, g)
     (gx_steps,) = torch.autograd.grad(y_steps, x, g)
@@ -83,7 +83,7 @@ def test_reset_zeroes_done_envs_and_keeps_others():
     kept = tuple(h.clone() for h in before)
     m.reset(torch.tensor([False, True, False, True]))
     after = m.get_hidden_state()
-    for b, a, k in zip(before, after, kept):
+    for b, a, k in zip(before, after, kept, strict=True):
         assert torch.equal(b, k)  # the old state object was not modified in place
         assert torch.equal(a[:, [0, 2]], k[:, [0, 2]]) and (a[:, [1, 3]] == 0).all()
     # A reset env now behaves like a fresh model on the same observation.
@@ -99,7 +99,7 @@ def test_forward_does_not_modify_stored_state_in_place():
     h = m.get_hidden_state()
     copy = tuple(x.clone() for x in h)
     m(_obs(4, 1))
-    assert all(torch.equal(a, b) for a, b in zip(h, copy))
+    assert all(torch.equal(a, b) for a, b in zip(h, copy, strict=True))
 
 
 def test_rollout_log_prob_equals_update_log_prob():

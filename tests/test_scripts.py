@@ -36,7 +36,8 @@ def test_train_writes_checkpoint_and_config(trained):
     assert ckpts, "no checkpoint written"
     ckpt = torch.load(ckpts[-1], weights_only=False)
     assert {"actor_state_dict", "critic_state_dict", "optimizer_state_dict"} <= set(ckpt)
-    cfg = json.load(open(os.path.join(runs[0], "config.json")))
+    with open(os.path.join(runs[0], "config.json")) as f:
+        cfg = json.load(f)
     assert cfg["policy"] == "mamba" and cfg["env"]["num_envs"] == 4
     assert cfg["obs_shapes"] == {"proprio": [93], "depth": [4, 64, 64]}
     assert cfg["rsl_rl"]["algorithm"]["gamma"] == 0.99 and cfg["rsl_rl"]["num_steps_per_env"] == 24

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 import torch
-
 from conftest import ROOT, make_env
+
 from loco_warp.config import EnvCfg, TerrainCfg
 from loco_warp.registry import get_task, list_tasks, register_task
 from loco_warp.terrain import Terrain, rugged_blocks
@@ -20,7 +20,7 @@ PAPER_TASKS = {"thin_obstacle", "rugged", "dynamic_obstacle", "thin_obstacle_rug
 
 
 def test_paper_tasks_are_registered():
-    assert PAPER_TASKS <= set(list_tasks())
+    assert set(list_tasks()) >= PAPER_TASKS
 
 
 def test_registry_rejects_duplicates_and_unknown_names():
@@ -101,7 +101,8 @@ def test_the_guide_example_works_from_one_folder(tmp_path):
     """Extract the two files of docs/adding_a_task.md into a fresh folder and run the task."""
     import tasks
 
-    text = open(os.path.join(ROOT, "docs", "adding_a_task.md")).read()
+    with open(os.path.join(ROOT, "docs", "adding_a_task.md")) as f:
+        text = f.read()
     blocks = re.findall(r"```python\n(.*?)```", text, re.S)
     assert len(blocks) == 2
     pkg = tmp_path / "wavy"

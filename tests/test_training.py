@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from conftest import make_env
+
 from loco_warp.models import POLICIES
 from loco_warp.runner import make_runner
 from loco_warp.train_cfg import TrainCfg

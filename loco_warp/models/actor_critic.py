@@ -22,9 +22,8 @@ import copy
 
 import torch
 import torch.nn as nn
-from tensordict import TensorDict
-
 from rsl_rl.utils import resolve_class, unpad_trajectories
+from tensordict import TensorDict
 
 from .mamba import MambaBackbone
 
@@ -285,7 +284,7 @@ class TokenModel(nn.Module):
 
         return OnnxPolicy(self)
 
-    def clone_for_export(self) -> "TokenModel":
+    def clone_for_export(self) -> TokenModel:
         m = copy.deepcopy(self).cpu().eval()
         m.hidden_state = None
         return m

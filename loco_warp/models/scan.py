@@ -46,7 +46,7 @@ def scan_reference(u, dt, dt_bias, A, B, C, D, h0):
 def _scan_no_grad(u, delta, A, B, C, D, h, keep_every: int | None):
     """Loop without autograd; returns y, last state and the states at every ``keep_every``-th token."""
     ys, kept = [], []
-    for t, (u_t, d_t, b_t, c_t) in enumerate(zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1))):
+    for t, (u_t, d_t, b_t, c_t) in enumerate(zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1), strict=True)):
         if keep_every and t % keep_every == 0:
             kept.append(h)
         h = torch.exp(d_t[..., None] * A) * h + (d_t * u_t)[..., None] * b_t[:, None, :]
