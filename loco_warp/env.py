@@ -204,8 +204,8 @@ class LocoEnv(VecEnv):
         self.collisions += in_contact.float()
         self.contact_steps = torch.where(in_contact, self.contact_steps + 1, torch.zeros_like(self.contact_steps))
         self.contact_start_x = torch.where(self.contact_steps == 1, self.base_pos[:, 0], self.contact_start_x)
-        progress = self.base_pos[:, 0] - self.contact_start_x
-        stuck = (self.contact_steps >= tc.stuck_steps) & (progress < tc.stuck_distance)
+        since_contact = self.base_pos[:, 0] - self.contact_start_x
+        stuck = (self.contact_steps >= tc.stuck_steps) & (since_contact < tc.stuck_distance)
         fall = (height < tc.min_base_height) | (tilt > tc.max_tilt) | (ground_f > tc.trunk_contact_force)
         self.term_fall, self.term_stuck = fall & ~bad, stuck & ~bad & ~fall
         return fall | stuck | bad, bad
@@ -236,11 +236,14 @@ class LocoEnv(VecEnv):
         log["term_stuck"] = (self.term_stuck & dones).float().sum() / cnt
         log["nan_resets"] = bad.float().sum()
         log["obstacle_density"] = torch.tensor(self.obstacle_density)
-        # Per-episode values of the envs that just finished (play.py aggregates these).
+        # Per-env values at this step, ``[N]`` each; entries where ``done`` is set end an episode (play.py
+        # aggregates these). Copies with a mask rather than boolean indexing: indexing would sync the host
+        # three more times per step during training, where nobody reads them.
         self.extras["episodes"] = {
-            "return": self.episode_return[dones],
-            "distance": self.progress[dones],
-            "collisions": self.collisions[dones],
+            "done": dones,
+            "return": self.episode_return.clone(),
+            "distance": self.progress.clone(),
+            "collisions": self.collisions.clone(),
         }
         if not self.terrain.flat:
             log["terrain_level"] = self.tile_row.float().mean()

@@ -176,11 +176,13 @@ def _profile(name, fn):
 
 
 def _scan_bench(model, b, t, dev):
-    """Time of the selective scan alone (one layer) at the rollout and training shapes."""
+    """Time of the selective scan alone (one layer, the model's ``scan_impl``) at the rollout and training shapes."""
     from loco_warp.models.scan import selective_scan
 
     layer = model.backbone.layers[0]
     e, n_state = layer.d_inner, layer.d_state
+    impl = layer.scan_impl
+    name = impl if impl != "auto" else "warp" if dev.startswith("cuda") else "chunked"  # what "auto" picks
     out = {}
     for label, bt, length in (("rollout", 4096, model.seq_len), ("train", b, t * model.seq_len)):
         xs = [torch.randn(bt, length, e, device=dev), torch.randn(bt, length, e, device=dev),
@@ -188,16 +190,15 @@ def _scan_bench(model, b, t, dev):
               torch.randn(bt, length, n_state, device=dev), torch.randn(bt, length, n_state, device=dev),
               layer.D.detach(), torch.zeros(bt, e, n_state, device=dev)]
         with torch.no_grad():
-            out[f"scan_fwd_ms_{label}"] = _timed(lambda xs=xs: selective_scan(*xs), dev, 3)
+            out[f"scan_fwd_ms_{label}"] = _timed(lambda xs=xs: selective_scan(*xs, impl=impl), dev, 3)
         if label == "train":
             req = [x.clone().requires_grad_() for x in xs]
-            for impl in ("warp",) if dev.startswith("cuda") else ("chunked",):
 
-                def fwd_bwd(impl=impl, req=req):
-                    y, h = selective_scan(*req, impl=impl)
-                    torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
+            def fwd_bwd(req=req):
+                y, h = selective_scan(*req, impl=impl)
+                torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 
-                out[f"scan_fwd_bwd_ms_train_{impl}"] = _timed(fwd_bwd, dev, 3)
+            out[f"scan_fwd_bwd_ms_train_{name}"] = _timed(fwd_bwd, dev, 3)
     return out
 
 

@@ -58,9 +58,10 @@ def main() -> None:
             actions = policy(obs)
             obs, _, dones, extras = env.step(actions)
             policy.reset(dones)
-            for k, v in extras.get("episodes", {}).items():
-                if k in stats:
-                    stats[k].extend(v.tolist())
+            episodes = extras.get("episodes")
+            if episodes is not None:
+                for k in stats:
+                    stats[k].extend(episodes[k][episodes["done"]].tolist())
     for k, v in stats.items():
         t = torch.tensor(v[: args.episodes])
         print(f"{k:>10}: {t.mean():9.2f} +- {t.std(unbiased=False):7.2f}")
