@@ -11,7 +11,6 @@ import dataclasses
 import glob
 import json
 import os
-import re
 import sys
 import time
 from collections.abc import Callable
@@ -22,14 +21,26 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit code 2."""
 
 
+class TrainingError(Exception):
+    """Training had to stop (non-finite policy, out of GPU memory): printed as one line, exit code 3. The
+    checkpoints written so far are left as they were."""
+
+
 def run_main(main: Callable[[], Any]) -> None:
     try:
         main()
     except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_one_line(e)}", file=sys.stderr)
         sys.exit(2)
+    except TrainingError as e:
+        print(f"error: {_one_line(e)}", file=sys.stderr)
+        sys.exit(3)
     except KeyboardInterrupt:
         sys.exit(130)
+
+
+def _one_line(e: Exception) -> str:
+    return " ".join(str(e).split())
 
 
 def positive_int(text: str) -> int:
@@ -40,6 +51,17 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got '{text}'") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got '{text}'") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
     return value
 
 
@@ -126,8 +148,9 @@ def new_run_dir(log_root: str | None, task: str, run_name: str | None, explicit:
 
 
 def _iteration(path: str) -> int:
-    m = re.search(r"model_(\d+)\.pt$", path)
-    return int(m.group(1)) if m else -1
+    from .checkpoints import checkpoint_iteration
+
+    return checkpoint_iteration(path)
 
 
 def latest_checkpoint(log_root: str, task: str) -> str:
@@ -153,16 +176,45 @@ def resolve_checkpoint(path: str) -> str:
 
 
 def load_checkpoint(path: str) -> dict:
-    """Load a checkpoint dict, with a clear error when the file is not one of ours."""
-    import torch
+    """Load a checkpoint dict with ``weights_only=True`` (pickled code never runs), with a one-line error when
+    the file is truncated, corrupt, holds pickled objects or is not an rsl-rl checkpoint."""
+    from .checkpoints import CheckpointError, read_checkpoint
 
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated / not a torch file
-        raise UserError(f"checkpoint '{path}' is corrupt or not a torch file ({type(e).__name__})") from None
-    if not isinstance(ckpt, dict) or "actor_state_dict" not in ckpt or "critic_state_dict" not in ckpt:
-        raise UserError(f"checkpoint '{path}' has no actor_state_dict/critic_state_dict (not an rsl-rl checkpoint)")
-    return ckpt
+        return read_checkpoint(path)
+    except CheckpointError as e:
+        raise UserError(str(e)) from None
+
+
+def find_checkpoint(checkpoint: str | None, log_root: str, task: str) -> tuple[str, dict]:
+    """(path, checkpoint dict) of ``--checkpoint`` (a file, or the newest checkpoint of a run folder that loads)
+    or, without it, of the newest loadable checkpoint of the newest run of ``task`` under ``log_root``.
+    Truncated/corrupt checkpoints inside a folder are skipped with a one-line warning on stderr; a file named
+    explicitly, or one holding pickled objects, is an error."""
+    from .checkpoints import CheckpointError, list_checkpoints, newest_loadable
+
+    if checkpoint and not os.path.isdir(checkpoint):
+        return resolve_checkpoint(checkpoint), load_checkpoint(checkpoint)
+    if checkpoint:
+        runs, where = [checkpoint], f"'{checkpoint}'"
+    else:
+        runs = sorted((d for d in glob.glob(os.path.join(log_root, task, "*")) if os.path.isdir(d)), reverse=True)
+        where = os.path.join(log_root, task)
+    seen = 0
+    for run in runs:
+        paths = list_checkpoints(run)
+        seen += len(paths)
+        try:
+            found = newest_loadable(paths)
+        except CheckpointError as e:
+            raise UserError(str(e)) from None
+        if found is not None:
+            return found
+    if seen:
+        raise UserError(f"no loadable checkpoint under {where}: all {seen} model_*.pt files are corrupt or truncated")
+    if checkpoint:
+        raise UserError(f"no model_*.pt checkpoint in '{checkpoint}'")
+    raise UserError(f"no checkpoint found under {where}; train first or pass --checkpoint")
 
 
 def run_config_of(checkpoint: str) -> dict | None:
@@ -179,8 +231,8 @@ def check_state_dict(path: str, name: str, saved: dict, model) -> None:
     own = model.state_dict()
     missing = [k for k in own if k not in saved]
     extra = [k for k in saved if k not in own]
-    shape = [f"{k}: {tuple(saved[k].shape)} vs {tuple(v.shape)}" for k, v in own.items()
-             if k in saved and tuple(saved[k].shape) != tuple(v.shape)]
+    shape = [f"{k}: {tuple(getattr(saved[k], 'shape', ()))} vs {tuple(v.shape)}" for k, v in own.items()
+             if k in saved and tuple(getattr(saved[k], "shape", (-1,))) != tuple(v.shape)]
     if missing or extra or shape:
         what = []
         if missing:

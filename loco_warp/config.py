@@ -17,7 +17,7 @@ class SimCfg:
     """Physics: SolverMuJoCo (mujoco_warp) with MuJoCo contacts."""
 
     dt: float = 0.005
-    """Physics step [s]."""
+    """Physics step [s] (at most obstacles.contact_timeconst / 2)."""
     substeps: int = 4
     """Physics steps per control step (control at 1 / (dt * substeps) = 50 Hz)."""
     iterations: int = 10
@@ -104,7 +104,21 @@ class ObstacleCfg:
     speed: tuple[float, float] = (0.0, 0.0)
     """Obstacle speed range, per env [m/s]; > 0 makes obstacles move during the episode."""
     clear_radius: float = 1.0
-    """No obstacle center closer than this to the spawn point [m]."""
+    """No obstacle center closer than this to the spawn point (xy) when obstacles are laid out [m]; a sampled
+    center inside the circle is moved along +x onto it. Moving obstacles may enter it later."""
+    contact_timeconst: float = 0.01
+    """MuJoCo solref time constant of robot-obstacle contacts [s]; must be >= 2 * sim.dt (MuJoCo's floor).
+    Measured (A1 driven into a 3 cm wall, base velocity re-set every control step, 5 ms x 4 substeps): MuJoCo's
+    default 0.02 lets shapes sink 2.0-2.4 cm in at 2 m/s (~500 N) and pass through at 4 m/s (12 cm beyond the
+    far face); 0.01 (= 2 * dt, the stiffest MuJoCo allows) keeps it to 0.3-0.5 cm at 2 m/s, 0.6 cm at 4 m/s,
+    0.9 cm at 6 m/s, nothing through, at no cost in speed. (dt/2 with 8 substeps costs 2x and is worse, shapes
+    pass through even at 2 m/s: contact softness, not tunnelling, is the cause; 5 cm walls still take 4 cm of
+    penetration at 4 m/s.) tests/test_physics.py asserts it."""
+    contact_dampratio: float = 1.0
+    """MuJoCo solref damping ratio of robot-obstacle contacts."""
+    contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
+    """MuJoCo solimp (dmin, dmax, width [m], midpoint, power) of robot-obstacle contacts (MuJoCo's default;
+    a stiffer (0.95, 0.99, ...) measured no better)."""
 
 
 @dataclass(kw_only=True)
@@ -168,6 +182,40 @@ class TerminationCfg:
 
 
 @dataclass(kw_only=True)
+class FaultCfg:
+    """Fault injection for robustness tests (:mod:`loco_warp.faults`); all off by default.
+
+    Each control step, every env independently (Bernoulli, drawn from the env's seeded generator) gets each
+    enabled fault with its probability. Faults are written after the physics step, so they take the paths real
+    faults take: a poisoned joint state or a forced overflow makes the env "bad" (reward 0, reset, counted in
+    ``nan_resets`` / ``env.nan_resets_total``). Batched, no host synchronisation.
+    """
+
+    state_fraction: float = 0.0
+    """Probability per env and control step that one random coordinate of the joint state (``joint_q [N, 19]``
+    or ``joint_qd [N, 18]``) is overwritten with a value of ``kind``; the env is detected as bad and reset."""
+    depth_fraction: float = 0.0
+    """Probability per env and control step that ``depth_pixels`` random pixels of the rendered depth image are
+    overwritten with a value of ``kind``. A depth fault is a sensor fault, the physics is intact: the env is not
+    reset; invalid pixels (NaN, +-Inf) read max range, as no-hit pixels do, and frames holding any are counted
+    in ``env.depth_faults_total``; finite values (kind "huge") are clipped to max range like any far reading
+    and are not counted. Nothing of a depth fault reaches an observation as NaN/Inf."""
+    overflow_fraction: float = 0.0
+    """Probability per env and control step that the solver's contact-overflow flag (``sim.overflow [N]``) is
+    forced on; the env is reset as bad (as on a real nconmax/njmax overflow). 1.0 forces it for every env."""
+    overflow_envs: tuple[int, ...] = ()
+    """Env ids whose overflow flag is forced on at every control step (in addition to ``overflow_fraction``)."""
+    kind: str = "mixed"
+    """Poison value: "nan", "inf" (random sign), "huge" (+-``huge_value``) or "mixed" (one of the three per env
+    and step, uniformly)."""
+    huge_value: float = 1e8
+    """Magnitude of "huge" values; the env detects joint states above 1e4 (positions) / 1e3 (velocities), so
+    smaller values inject a perturbation, not a detected fault."""
+    depth_pixels: int = 64
+    """Pixels overwritten per depth fault (random, possibly repeated)."""
+
+
+@dataclass(kw_only=True)
 class EnvCfg:
     """Everything that defines a vectorized locomotion environment."""
 
@@ -193,8 +241,12 @@ class EnvCfg:
     """Per-world obstacles."""
     terrain: TerrainCfg = field(default_factory=TerrainCfg)
     """Ground."""
+    reward_preset: str = "learnable"
+    """Named reward (``loco_warp.mdp.REWARD_PRESETS``): "learnable" (default), "paper_literal",
+    "locotransformer" or "none"; see loco_warp/mdp.py for the terms and why the default is not the literal one."""
     rewards: dict[str, RewardTerm] = field(default_factory=dict)
-    """Reward terms by name (each logged per episode as ``Episode/rew_<name>``)."""
+    """The task's reward terms, added to the preset's (a term of the same name replaces the preset's). Each term
+    is logged per episode as ``Episode/rew_<name>``."""
     terminations: TerminationCfg = field(default_factory=TerminationCfg)
     """Fall / collision / time-out rules."""
     steps_per_iteration: int = 24
@@ -203,6 +255,8 @@ class EnvCfg:
     """Initial yaw in [-range, range] [rad]."""
     init_joint_noise: float = 0.05
     """Uniform noise added to the initial joint positions [rad]."""
+    faults: FaultCfg = field(default_factory=FaultCfg)
+    """Fault injection for robustness tests (off by default)."""
 
 
 def to_dict(obj: Any) -> Any:

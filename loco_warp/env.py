@@ -28,7 +28,9 @@ import warp as wp
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
+from . import mdp
 from .config import EnvCfg
+from .faults import FaultInjector
 from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
 from .robot import RobotCfg
 from .sim import PARK_Z, Simulation
@@ -39,6 +41,8 @@ PROPRIO_HISTORY = 3
 """Frames in the proprioceptive observation (93 = 3 x 31)."""
 PROPRIO_LAYOUT = {"quat": slice(0, 4), "ang_vel": slice(4, 7), "joint_pos": slice(7, 19), "action": slice(19, 31)}
 """Slices of one 31-value frame; frame ``i`` (0 = newest) starts at ``31 * i``."""
+MET_OBSTACLE_MARGIN = 0.3
+"""An episode met an obstacle when its progress came this close to the nearest obstacle's front face [m]."""
 
 
 def resolve_device(device: str | None) -> str:
@@ -61,6 +65,8 @@ class LocoEnv(VecEnv):
             raise ValueError(f"num_envs must be a positive integer, got {cfg.num_envs!r}")
         self.cfg = cfg
         self.robot = robot
+        self.reward_terms = mdp.reward_terms(cfg.reward_preset, cfg.rewards)
+        """Resolved reward terms: the preset's plus the task's."""
         self.device = resolve_device(cfg.device)
         self.num_envs = n = cfg.num_envs
         self.num_actions = robot.num_joints
@@ -89,12 +95,13 @@ class LocoEnv(VecEnv):
         self.origin = torch.zeros(n, 3, device=dev)
         self.tile_row = torch.zeros(n, dtype=torch.long, device=dev)
         self.tile_col = torch.zeros(n, dtype=torch.long, device=dev)
-        self.episode_sums = {name: torch.zeros(n, device=dev) for name in cfg.rewards}
+        self.episode_sums = {name: torch.zeros(n, device=dev) for name in self.reward_terms}
         self.episode_return = torch.zeros(n, device=dev)
         self.collisions = torch.zeros(n, device=dev)
         self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)
         self.contact_start_x = torch.zeros(n, device=dev)
-        self.nan_resets_total = 0
+        self.nan_resets_total = torch.zeros((), dtype=torch.long, device=dev)  # bad envs reset, running (no sync)
+        self.depth_faults_total = torch.zeros((), dtype=torch.long, device=dev)  # frames with NaN/Inf depth
         self.obstacle_vel = torch.zeros(n, max(1, self.sim.num_obstacles), 2, device=dev)
         self.obstacle_active = torch.zeros(n, max(1, self.sim.num_obstacles), dtype=torch.bool, device=dev)
         self.obstacle_density = cfg.obstacles.density[0]
@@ -119,6 +126,7 @@ class LocoEnv(VecEnv):
         self._course_lo = torch.tensor([oc.x_range[0], oc.y_range[0]], device=dev)
         self._course_hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=dev)
         self.extras: dict = {"log": {}}
+        self.faults = FaultInjector(cfg.faults, n, dev, self.gen)  # off unless env.faults.* is set
         self._reset_envs(torch.ones(n, dtype=torch.bool, device=dev))
         self._obs = self._compute_observations()
 
@@ -137,11 +145,12 @@ class LocoEnv(VecEnv):
         self.common_step_counter += 1
         if self.cfg.obstacles.speed[1] > 0.0 and self.sim.num_obstacles > 0:
             self._move_obstacles()
+        self.faults.inject_state(self.sim)  # after the physics step, as a real fault would appear
 
         terminated, bad = self._check_terminations()
+        self.nan_resets_total += bad.sum()
         truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
-        rewards = self._compute_rewards()
-        rewards = torch.where(bad, torch.zeros_like(rewards), rewards)
+        rewards = self._compute_rewards(bad)
         self.episode_return += rewards
         dones = terminated | truncated
 
@@ -181,8 +190,19 @@ class LocoEnv(VecEnv):
 
     @property
     def joint_torque(self) -> torch.Tensor:
-        """Drive torques applied in the last physics step [N*m]."""
-        return self.sim.actuator_force
+        """Drive torques ``[N, 12]`` the joints really got in the last physics substep, i.e. clamped to
+        :attr:`torque_limit` (MuJoCo ``qfrc_actuator`` at the actuated dofs) [N*m]."""
+        return self.sim.joint_torque
+
+    @property
+    def torque_sq_integral(self) -> torch.Tensor:
+        """Sum over the substeps of the last control step of ``||joint_torque||^2 * dt``, ``[N]`` [N^2*m^2*s]."""
+        return self.sim.torque_sq_integral
+
+    @property
+    def torque_limit(self) -> torch.Tensor:
+        """Per-env drive torque limit ``[N, 12]`` (effort limit x randomized motor strength) [N*m]."""
+        return self.sim.torque_limit
 
     @property
     def progress(self) -> torch.Tensor:
@@ -194,7 +214,7 @@ class LocoEnv(VecEnv):
         tc = self.cfg.terminations
         q, qd = self.sim.joint_q, self.sim.joint_qd
         bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | (self.sim.overflow != 0)
-        bad |= (q[:, :3].abs() > 1e4).any(dim=1) | (qd.abs() > 1e3).any(dim=1)
+        bad |= (q.abs() > 1e4).any(dim=1) | (qd.abs() > 1e3).any(dim=1)  # positions [m], quat, joint angles [rad]
         quat = torch.nan_to_num(self.base_quat)
         up = quat_rotate(quat, self._world_up)
         tilt = torch.acos(up[:, 2].clamp(-1.0, 1.0))
@@ -210,20 +230,25 @@ class LocoEnv(VecEnv):
         self.term_fall, self.term_stuck = fall & ~bad, stuck & ~bad & ~fall
         return fall | stuck | bad, bad
 
-    def _compute_rewards(self) -> torch.Tensor:
+    def _compute_rewards(self, bad: torch.Tensor | None = None) -> torch.Tensor:
+        """``sum_k weight_k * term_k`` per env ``[N]``; 0 for the envs in ``bad`` (NaN/overflow, about to reset)."""
         total = torch.zeros(self.num_envs, device=self.device)
-        for name, term in self.cfg.rewards.items():
+        for name, term in self.reward_terms.items():
             value = term.weight * torch.nan_to_num(term.func(self, **term.params), 0.0, 0.0, 0.0)
+            if bad is not None:
+                value = torch.where(bad, torch.zeros_like(value), value)
             self.episode_sums[name] += value
             total += value
         return total
 
     def _log_episodes(self, dones: torch.Tensor, bad: torch.Tensor) -> None:
-        d = dones.float()
-        cnt = d.sum().clamp(min=1.0)
+        cnt = dones.float().sum().clamp(min=1.0)
+        # Episode metrics average over episodes that ended normally: a NaN/overflow env's state is garbage.
+        d = (dones & ~bad).float()
+        cnt_valid = d.sum().clamp(min=1.0)
 
         def mean(x):
-            return (torch.nan_to_num(x) * d).sum() / cnt
+            return (torch.nan_to_num(x, 0.0, 0.0, 0.0) * d).sum() / cnt_valid
 
         log = self.extras["log"]
         log["return"] = mean(self.episode_return)
@@ -244,9 +269,30 @@ class LocoEnv(VecEnv):
             "return": self.episode_return.clone(),
             "distance": self.progress.clone(),
             "collisions": self.collisions.clone(),
+            "length": self.episode_length_buf.clone(),
+            "fall": self.term_fall.clone(),
+            "stuck": self.term_stuck.clone(),
+            "nan": bad.clone(),
+            "met_obstacle": self._met_obstacle(),
         }
         if not self.terrain.flat:
             log["terrain_level"] = self.tile_row.float().mean()
+
+    def _met_obstacle(self) -> torch.Tensor:
+        """``[N]`` bool: the episode reached an obstacle -- it collided, or the base walked past the front face of
+        the nearest active obstacle ahead of the spawn minus :data:`MET_OBSTACLE_MARGIN` (the paper counts
+        collisions over such episodes). Poses are those at the episode end (exact for static obstacles)."""
+        met = self.collisions > 0
+        if self.sim.num_obstacles == 0:
+            return met
+        xform, half = self.sim.obstacle_state()  # [N, K, 7] (pos, quat xyzw), [N, K, 3]
+        qx, qy, qz, qw = xform[..., 3], xform[..., 4], xform[..., 5], xform[..., 6]
+        # Half extent of the rotated box along world x: sum_j |R[0, j]| * half_j.
+        r0 = torch.stack([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)], dim=-1)
+        front = xform[..., 0] - (r0.abs() * half).sum(-1) - self.origin[:, None, 0]  # [N, K] rel. to the spawn [m]
+        ahead = self.obstacle_active & (xform[..., 0] > self.origin[:, None, 0])
+        nearest = torch.where(ahead, front, torch.full_like(front, math.inf)).min(dim=1).values
+        return met | (self.progress >= nearest - MET_OBSTACLE_MARGIN)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -320,8 +366,12 @@ class LocoEnv(VecEnv):
         n_active = round(self.obstacle_density * k)
         rank = torch.argsort(torch.rand(n, k, device=dev, generator=g), dim=1).argsort(dim=1)
         active = rank < n_active
-        x = self.origin[:, None, 0] + u(oc.x_range, n, k)
-        y = self.origin[:, None, 1] + u(oc.y_range, n, k)
+        dx, dy = u(oc.x_range, n, k), u(oc.y_range, n, k)
+        # clear_radius: a center inside the circle around the spawn point moves along +x onto the circle.
+        r2 = oc.clear_radius**2
+        dx = torch.where(dx * dx + dy * dy < r2, torch.sqrt((r2 - dy * dy).clamp(min=0.0)), dx)
+        x = self.origin[:, None, 0] + dx
+        y = self.origin[:, None, 1] + dy
         thick = u(oc.thickness, n, k)
         height = u(oc.height, n, k)
         is_pole = torch.arange(k, device=dev)[None, :] < round(oc.pole_fraction * k)
@@ -399,8 +449,13 @@ class LocoEnv(VecEnv):
         self.action_hist = torch.cat([self.actions[:, None], self.action_hist[:, :-1]], dim=1)
 
         depth = self.sim.render_depth() if cc.enabled else self.sim.depth
+        depth = self.faults.poison_depth(depth)
+        # Invalid pixels (NaN, +-Inf) read max range, like no-hit pixels; frames holding any are counted (a frame's
+        # sum is non-finite iff it holds one: depths are bounded; one reduction, cheaper than isfinite per pixel).
+        self.depth_faults_total += (~torch.isfinite(depth.sum(dim=(1, 2)))).sum()
         # A new tensor (never the sensor buffer itself), so the in-place salt noise below is safe.
-        frame = torch.nan_to_num(depth, cc.max_range).clamp(0.0, cc.max_range) / cc.max_range
+        frame = torch.nan_to_num(depth, cc.max_range, cc.max_range, cc.max_range).clamp(0.0, cc.max_range)
+        frame = frame / cc.max_range
         # Salt noise: per frame K ~ U{salt_min..salt_max} random pixels read max range.
         hw = cc.height * cc.width
         k = torch.randint(cc.salt_min, cc.salt_max + 1, (n, 1), device=dev, generator=self.gen)

@@ -6,13 +6,13 @@ import json
 import os
 
 from .cli import (
+    TrainingError,
     UserError,
     apply_override,
     check_state_dict,
+    find_checkpoint,
     get_task_or_fail,
-    latest_checkpoint,
     load_checkpoint,
-    resolve_checkpoint,
     run_config_of,
 )
 from .config import to_dict
@@ -42,6 +42,9 @@ def build_configs(args, play: bool = False):
     env_cfg.steps_per_iteration = train_cfg.num_steps_per_env
     if not 0.0 < train_cfg.torch_memory_fraction <= 1.0:
         raise UserError(f"train.torch_memory_fraction must be in (0, 1], got {train_cfg.torch_memory_fraction}")
+    from .validation import validate_configs
+
+    validate_configs(env_cfg, train_cfg)  # types, ranges and choices of every field, before anything is built
     return spec, env_cfg, train_cfg
 
 
@@ -70,9 +73,10 @@ def configure_torch() -> None:
     torch.set_flush_denormal(True)
 
 
-def make_runner(env, train_cfg, log_dir: str | None, run_name: str = ""):
+def make_runner(env, train_cfg, log_dir: str | None, run_name: str = "", keep_checkpoints: int = 5):
+    """A :class:`LocoRunner` for ``env``. The global torch RNG is seeded from ``env.cfg.seed`` first: initial
+    weights, action noise, mini-batch shuffles and random episode starts then repeat per seed."""
     import torch
-    from rsl_rl.runners import OnPolicyRunner
 
     configure_torch()
     from .train_cfg import to_rsl_rl
@@ -82,8 +86,168 @@ def make_runner(env, train_cfg, log_dir: str | None, run_name: str = ""):
         torch.cuda.set_per_process_memory_fraction(frac, torch.device(env.device))
 
     rsl_cfg = to_rsl_rl(train_cfg, env.num_envs, run_name)
-    runner = OnPolicyRunner(env, rsl_cfg, log_dir=log_dir, device=env.device)
+    torch.manual_seed(int(getattr(env.cfg, "seed", 0)))
+    runner = loco_runner_class()(env, rsl_cfg, log_dir=log_dir, device=env.device, keep_checkpoints=keep_checkpoints)
     return runner, rsl_cfg
+
+
+def is_out_of_memory(e: BaseException) -> bool:
+    """A GPU allocation failure from PyTorch, cuBLAS/cuDNN or Warp (a failed allocation or graph launch)."""
+    import torch
+
+    if isinstance(e, torch.cuda.OutOfMemoryError):
+        return True
+    if not isinstance(e, RuntimeError):
+        return False
+    text = str(e).lower()
+    return ("out of memory" in text or "alloc_failed" in text
+            or ("failed to allocate" in text and "cuda" in text))
+
+
+_LOCO_RUNNER = None
+
+
+def loco_runner_class():
+    """:class:`LocoRunner`, defined on first use (importing rsl-rl takes seconds; the scripts check their
+    inputs first)."""
+    global _LOCO_RUNNER
+    if _LOCO_RUNNER is not None:
+        return _LOCO_RUNNER
+    import math
+    from itertools import chain
+
+    import torch
+    from rsl_rl.runners import OnPolicyRunner
+
+    from .checkpoints import atomic_save, curriculum_state, list_checkpoints, prune_checkpoints, restore_curriculum
+
+    class LocoRunner(OnPolicyRunner):
+        """rsl-rl's ``OnPolicyRunner`` made crash-safe (docs/reliability.md): checkpoints are written atomically,
+        the newest ``keep_checkpoints`` of the run are kept (0: all), and they carry the env's curriculum;
+        loading never unpickles code; a non-finite policy or a GPU out-of-memory error stops training with one
+        line (:class:`~loco_warp.cli.TrainingError`) and saves nothing over the last good checkpoint."""
+
+        def __init__(self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu",
+                     keep_checkpoints: int = 5):
+            super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+            self.keep_checkpoints = keep_checkpoints
+            self.iteration_callbacks.append(LocoRunner._check_policy_finite)
+
+        # --- checkpoints -------------------------------------------------------------------------------
+        def save(self, path: str, infos: dict | None = None) -> None:
+            it = self.current_learning_iteration
+            saved = self.alg.save()
+            saved["iter"] = it
+            saved["infos"] = {**(infos or {}), "curriculum": curriculum_state(self.env)}
+            atomic_save(saved, path, iteration=it)
+            prune_checkpoints(os.path.dirname(os.path.abspath(path)), self.keep_checkpoints)
+            self.logger.save_model(path, it)  # type: ignore[arg-type]
+
+        def load(self, path: str, load_cfg: dict | None = None, strict: bool = True,
+                 map_location: str | None = None) -> dict:
+            """Like rsl-rl's ``load`` but with ``torch.load(weights_only=True)`` (``map_location`` is ignored:
+            tensors load onto the CPU and are copied into the models and optimizer where they live)."""
+            return self.load_dict(path, load_checkpoint(path), load_cfg, strict)
+
+        def load_dict(self, path: str, ckpt: dict, load_cfg: dict | None = None, strict: bool = True) -> dict:
+            """Load an already read checkpoint dict. ``load_cfg`` keys: actor, critic, optimizer, iteration (as
+            rsl-rl) and curriculum (restore the env's curriculum state). Mismatches raise a one-line UserError
+            before anything is changed."""
+            cfg = load_cfg or {"actor": True, "critic": True, "optimizer": True, "iteration": True,
+                               "curriculum": True}
+            check_state_dict(path, "actor", ckpt["actor_state_dict"], self.alg.get_policy())
+            check_state_dict(path, "critic", ckpt["critic_state_dict"], self.alg._raw_critic)
+            for part in ("actor_state_dict", "critic_state_dict"):
+                bad = [k for k, v in ckpt[part].items()
+                       if torch.is_tensor(v) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+                if bad:
+                    raise UserError(f"checkpoint '{path}' holds non-finite (NaN/Inf) values in {part} "
+                                    f"({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})")
+            if cfg.get("optimizer"):
+                opt = ckpt.get("optimizer_state_dict")
+                ours = self.alg.optimizer.state_dict()["param_groups"]
+                if not isinstance(opt, dict) or not isinstance(opt.get("param_groups"), list):
+                    raise UserError(f"checkpoint '{path}' has no optimizer state to resume from")
+                sizes = [len(g.get("params", [])) for g in opt["param_groups"]]
+                if sizes != [len(g["params"]) for g in ours]:
+                    raise UserError(f"checkpoint '{path}' is incompatible with this optimizer (parameter groups "
+                                    f"of {sizes} vs {[len(g['params']) for g in ours]} tensors)")
+            if cfg.get("iteration") and not isinstance(ckpt.get("iter"), int):
+                raise UserError(f"checkpoint '{path}' has no iteration counter")
+            try:
+                load_iteration = self.alg.load(ckpt, cfg, strict)
+            except (RuntimeError, ValueError, KeyError, TypeError) as e:
+                raise UserError(f"checkpoint '{path}' does not fit this model ({str(e).splitlines()[0]})") from None
+            if load_iteration:
+                self.current_learning_iteration = ckpt["iter"]
+            infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
+            if cfg.get("curriculum") and isinstance(infos.get("curriculum"), dict):
+                restore_curriculum(self.env, infos["curriculum"])
+            return infos
+
+        # --- training ----------------------------------------------------------------------------------
+        def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+            try:
+                super().learn(num_learning_iterations, init_at_random_ep_len=init_at_random_ep_len)
+            except Exception as e:
+                if is_out_of_memory(e):
+                    raise TrainingError(self._oom_message()) from None
+                if isinstance(e, RuntimeError) and "normal expects all elements of std" in str(e):
+                    # torch.normal refuses a NaN std (mid-update or mid-rollout), before the iteration's check
+                    what = self._non_finite() or "the policy's action std is non-finite (NaN)"
+                    raise self._policy_error(self._iteration_in_progress(), what) from None
+                raise
+
+        def _iteration_in_progress(self) -> int:
+            it = self.current_learning_iteration
+            return 0 if it is None else it + 1
+
+        def _last_checkpoint(self) -> str:
+            log_dir = self.logger.log_dir
+            ckpts = list_checkpoints(log_dir) if log_dir else []
+            return f"last checkpoint {ckpts[0]}" if ckpts else "no checkpoint written yet"
+
+        def _oom_message(self) -> str:
+            n = self.env.num_envs
+            mb = max(1, n * self.cfg["num_steps_per_env"] // max(1, self.alg.num_mini_batches))
+            return (f"out of GPU memory in iteration {self._iteration_in_progress()} on {self.device} ({n} envs, "
+                    f"PPO mini-batches of {mb} samples): lower --set train.ppo.mini_batch_size={max(1, mb // 2)} "
+                    f"or --num_envs {max(1, n // 2)}, or leave Warp room with --set "
+                    f"train.torch_memory_fraction=0.75; checkpoints are intact ({self._last_checkpoint()})")
+
+        def _non_finite(self, loss_dict: dict | None = None) -> str | None:
+            """What is non-finite in the policy, or None: the rollout's actions (the env silently zeroes
+            non-finite ones), then every actor/critic parameter, then the losses. One host sync."""
+            alg = self.alg
+            params = list(dict.fromkeys(chain(alg._raw_actor.parameters(), alg._raw_critic.parameters())))
+            flags = torch.stack([torch.isfinite(alg.storage.actions).all(),
+                                 *(torch.isfinite(p).all() for p in params)]).tolist()
+            losses = [k for k, v in (loss_dict or {}).items() if v is not None and not math.isfinite(v)]
+            if not flags[0]:
+                return "the policy emitted non-finite actions (NaN/Inf) in its rollout"
+            if not all(flags[1:]):
+                names = {id(p): n for m in (alg._raw_actor, alg._raw_critic) for n, p in m.named_parameters()}
+                bad = [names.get(id(p), "?") for p, ok in zip(params, flags[1:], strict=True) if not ok]
+                return (f"the PPO update made {len(bad)} parameter tensor(s) non-finite "
+                        f"({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''})")
+            if losses:
+                return f"the PPO losses are non-finite ({', '.join(losses)})"
+            return None
+
+        def _policy_error(self, it: int, what: str) -> TrainingError:
+            return TrainingError(f"training stopped in iteration {it}: {what}; nothing was saved over the last "
+                                 f"good checkpoint ({self._last_checkpoint()}). Try a lower "
+                                 f"train.ppo.learning_rate or train.ppo.max_grad_norm")
+
+        @staticmethod
+        def _check_policy_finite(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
+            """Iteration callback: after the update of iteration ``it``, before its checkpoint."""
+            what = runner._non_finite(loss_dict)
+            if what is not None:
+                raise runner._policy_error(it, what)
+
+    _LOCO_RUNNER = LocoRunner
+    return LocoRunner
 
 
 def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg) -> None:
@@ -101,11 +265,12 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg) -> None:
         json.dump(data, f, indent=2)
 
 
-def load_into_runner(runner, path: str, ckpt: dict, load_optimizer: bool) -> None:
-    check_state_dict(path, "actor", ckpt["actor_state_dict"], runner.alg.get_policy())
-    check_state_dict(path, "critic", ckpt["critic_state_dict"], runner.alg._raw_critic)
-    runner.load(path, load_cfg={"actor": True, "critic": True, "optimizer": load_optimizer, "iteration": True},
-                map_location=str(runner.device))
+def load_into_runner(runner, path: str, ckpt: dict, load_optimizer: bool) -> dict:
+    """Load a checkpoint read by :func:`~loco_warp.cli.load_checkpoint` into ``runner``. ``load_optimizer=True``
+    resumes training: optimizer state, iteration counter and the env's curriculum are restored too. Returns
+    the checkpoint's ``infos``."""
+    return runner.load_dict(path, ckpt, {"actor": True, "critic": True, "optimizer": load_optimizer,
+                                         "iteration": True, "curriculum": load_optimizer})
 
 
 def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
@@ -124,10 +289,11 @@ def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
 def find_trained_policy(args, task_name: str, train_cfg):
     """Checkpoint of ``--checkpoint`` (file or run folder) or the newest run of the task; the policy settings
     saved beside it replace the task's defaults. Returns (path, checkpoint dict, saved run config or None)."""
-    path = resolve_checkpoint(args.checkpoint) if args.checkpoint else latest_checkpoint(args.log_root, task_name)
-    ckpt = load_checkpoint(path)
+    path, ckpt = find_checkpoint(args.checkpoint, args.log_root, task_name)
     run_cfg = run_config_of(path)
     if run_cfg:
         train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
         train_cfg.policy_kwargs = run_cfg.get("train", {}).get("policy_kwargs", {}) or {}
+        # Runs from before the shared trunk existed had separate actor and critic backbones.
+        train_cfg.shared_trunk = bool(run_cfg.get("train", {}).get("shared_trunk", False))
     return path, ckpt, run_cfg

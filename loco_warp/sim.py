@@ -21,6 +21,8 @@ from .terrain import Terrain
 
 PARK_Z = -20.0
 """Height of parked (inactive) obstacles [m]; far below any terrain, static, so they never interact."""
+OBSTACLE_SOLMIX = 1.0e6
+"""MuJoCo solmix of obstacle geoms (robot geoms: 1): contact solref/solimp are ~100% the obstacle's."""
 
 
 @wp.kernel(enable_backward=False)
@@ -34,6 +36,33 @@ def _camera_transforms_kernel(
     """World-space camera pose per world: base pose * mount offset."""
     w = wp.tid()
     out[w] = wp.transform_multiply(body_q[w * bodies_per_world + base_body], mount)
+
+
+@wp.kernel(enable_backward=False)
+def _torque_sq_accumulate_kernel(
+    qfrc: wp.array[wp.float32],
+    dofs_per_world: int,
+    first_dof: int,
+    num_dofs: int,
+    dt: float,
+    reset: int,
+    out: wp.array[wp.float32],
+):
+    """Per world: ``out += dt * sum_j qfrc[first_dof + j]^2`` over the actuated dofs (``out = ...`` if ``reset``).
+
+    ``qfrc`` is the applied (clamped) actuator torque in Newton dof order ``[N * dofs_per_world]`` [N*m];
+    ``out [N]`` [N^2*m^2*s].
+    """
+    w = wp.tid()
+    base = w * dofs_per_world + first_dof
+    acc = float(0.0)
+    for j in range(num_dofs):
+        tau = qfrc[base + j]
+        acc += tau * tau
+    if reset != 0:
+        out[w] = acc * dt
+    else:
+        out[w] = out[w] + acc * dt
 
 
 def camera_mount_transform(robot: RobotCfg) -> wp.transform:
@@ -50,7 +79,10 @@ class Simulation:
     Torch views (zero-copy, ``N = num_envs``):
         joint_q ``[N, 19]`` (base pos, base quat xyzw, 12 joints), joint_qd ``[N, 18]`` (world-frame base
         linear and angular velocity, 12 joint rates), body_q ``[N, B, 7]``, target_q ``[N, 19]``,
-        depth ``[N, H, W]`` forward depth [m], obstacle_xform ``[N, K, 7]``, obstacle_half ``[N, K, 3]``.
+        depth ``[N, H, W]`` forward depth [m], obstacle_xform ``[N, K, 7]``, obstacle_half ``[N, K, 3]``,
+        joint_torque ``[N, 12]`` applied (clamped) drive torques of the last substep [N*m],
+        torque_sq_integral ``[N]`` sum over the substeps of the last control step of ||tau||^2 * dt [N^2*m^2*s],
+        torque_limit ``[N, 12]`` per-env drive torque limit [N*m].
     """
 
     def __init__(self, cfg: EnvCfg, robot: RobotCfg, device: str):
@@ -81,7 +113,7 @@ class Simulation:
         q_start, qd_start = tmpl.joint_q_start, tmpl.joint_qd_start
         self.q_idx = [q_start[j] for j in act_joints]
         self.qd_idx = [qd_start[j] for j in act_joints]
-        if self.q_idx != list(range(7, 7 + robot.num_joints)):
+        if self.q_idx != list(range(7, 7 + robot.num_joints)) or self.qd_idx != list(range(6, 6 + robot.num_joints)):
             raise ValueError("robot MJCF must have the free root joint first and the actuated joints in policy order")
         tmpl.joint_q[2] = robot.init_base_height
         for qi, val in zip(self.q_idx, robot.default_joint_pos, strict=True):
@@ -93,12 +125,21 @@ class Simulation:
             tmpl.joint_effort_limit[di] = robot.effort_limit
         body_labels = [lbl.rsplit("/", 1)[-1] for lbl in tmpl.body_label]
         self.base_body = body_labels.index(robot.base_body)
-        obstacle_cfg = newton.ModelBuilder.ShapeConfig(mu=ground_mu)
+        oc = cfg.obstacles
+        if oc.contact_timeconst < 2.0 * cfg.sim.dt - 1e-9:
+            raise ValueError(f"obstacles.contact_timeconst must be >= 2 * sim.dt = {2.0 * cfg.sim.dt:g} s "
+                             f"(MuJoCo clamps it there), got {oc.contact_timeconst:g}")
+        # Robot-obstacle contacts take the obstacle's solref/solimp: SolverMuJoCo maps ke/kd to solref
+        # exactly (timeconst = 2/kd, dampratio = kd/2/sqrt(ke)), and a dominant solmix makes MuJoCo use the
+        # obstacle's values instead of averaging them with the robot geom's (friction stays max(), as before).
+        tc, zeta = oc.contact_timeconst, oc.contact_dampratio
+        obstacle_cfg = newton.ModelBuilder.ShapeConfig(mu=ground_mu, ke=1.0 / (tc * zeta) ** 2, kd=2.0 / tc)
+        obstacle_attrs = {"mujoco:geom_solimp": tuple(oc.contact_solimp), "mujoco:geom_solmix": OBSTACLE_SOLMIX}
         for i in range(k):
             tmpl.add_shape_box(
                 -1,
                 xform=wp.transform(wp.vec3(0.0, 0.0, PARK_Z - i), wp.quat_identity()),
-                hx=0.02, hy=0.5, hz=0.5, cfg=obstacle_cfg, label=f"obstacle_{i}",
+                hx=0.02, hy=0.5, hz=0.5, cfg=obstacle_cfg, label=f"obstacle_{i}", custom_attributes=obstacle_attrs,
             )
         self.shapes_per_world = tmpl.shape_count
 
@@ -137,7 +178,13 @@ class Simulation:
             model, rigid_contact_max=self.solver.get_max_contact_count(), soft_contact_max=0
         )
         self.contacts = self.pipeline.contacts()
-        kinds = set(self.contact_sensor.solver_observable_kinds) | {self.solver.ObservableKind.OVERFLOW}
+        # QFRC_ACTUATOR: the actuator torque as MuJoCo applies it, i.e. after the joint-level clamp to the
+        # effort limit (jnt_actfrcrange), in Newton dof order. (mjw_data.actuator_force is the unclamped
+        # actuator output: at high Kp it reads several times the limit.)
+        kinds = set(self.contact_sensor.solver_observable_kinds) | {
+            self.solver.ObservableKind.OVERFLOW,
+            self.solver.ObservableKind.QFRC_ACTUATOR,
+        }
         self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
         cp = self.contact_sensor.counterpart_indices
         ncol = self.contact_sensor.force_matrix.shape[1]
@@ -161,7 +208,12 @@ class Simulation:
         self.target_q = wp.to_torch(self.control.joint_target_q).view(n, -1)
         self.target_q[:] = self.joint_q
         self.default_joint_q = self.joint_q.clone()
-        self.actuator_force = wp.to_torch(self.solver.mjw_data.actuator_force).view(n, -1)
+        self.actuator_force = wp.to_torch(self.solver.mjw_data.actuator_force).view(n, -1)  # unclamped
+        self.dofs_per_world = model.joint_dof_count // n
+        qfrc = wp.to_torch(self.observables.qfrc_actuator).view(n, self.dofs_per_world)
+        self.joint_torque = qfrc[:, self.qd_idx[0] : self.qd_idx[-1] + 1]
+        self._torque_sq_wp = wp.zeros(n, dtype=wp.float32, device=device)
+        self.torque_sq_integral = wp.to_torch(self._torque_sq_wp)
         self.overflow = wp.to_torch(self.observables.overflow).view(n)
         self.force_matrix = wp.to_torch(self.contact_sensor.force_matrix).view(n, b, ncol, 3)
         shape_xf = wp.to_torch(model.shape_transform).view(-1, 7)
@@ -174,6 +226,7 @@ class Simulation:
         self._dof_ke_full = wp.to_torch(model.joint_target_ke).view(n, -1)
         self._dof_kd_full = wp.to_torch(model.joint_target_kd).view(n, -1)
         self._effort_full = wp.to_torch(model.joint_effort_limit).view(n, -1)
+        self.torque_limit = self._effort_full[:, self.qd_idx[0] : self.qd_idx[-1] + 1]
         self._body_mass = wp.to_torch(model.body_mass).view(n, b)
         self._body_inertia = wp.to_torch(model.body_inertia).view(n, b, 3, 3)
         self._shape_mu = wp.to_torch(model.shape_material_mu)
@@ -208,9 +261,15 @@ class Simulation:
     # ------------------------------------------------------------------------------------------
     def _step_physics(self) -> None:
         s0, s1 = self.state_0, self.state_1
-        for _ in range(self.cfg.sim.substeps):
-            self.solver.step(s0, s1, self.control, self.contacts, self.cfg.sim.dt, observables=self.observables)
+        dt, first, nj = self.cfg.sim.dt, self.qd_idx[0], len(self.qd_idx)
+        for i in range(self.cfg.sim.substeps):
+            self.solver.step(s0, s1, self.control, self.contacts, dt, observables=self.observables)
             s0, s1 = s1, s0
+            wp.launch(  # energy integral of this control step, accumulated inside the captured graph
+                _torque_sq_accumulate_kernel, dim=self.num_envs,
+                inputs=[self.observables.qfrc_actuator, self.dofs_per_world, first, nj, dt, int(i == 0)],
+                outputs=[self._torque_sq_wp], device=self.device,
+            )
         if self.cfg.sim.substeps % 2 == 1:  # keep the result in state_0, where the torch views point
             self.state_0.assign(self.state_1)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,17 +20,22 @@ class PPOCfg:
     entropy_coef: float = 0.005
     """Entropy bonus."""
     learning_rate: float = 2e-4
-    """Adam learning rate."""
+    """Adam learning rate (the paper's); with the adaptive schedule only the starting value."""
     num_learning_epochs: int = 3
     """Passes over the rollout per iteration."""
-    mini_batch_size: int = 1024
-    """Target samples per mini-batch; ``num_mini_batches = max(1, num_envs * steps // mini_batch_size)``."""
+    mini_batch_size: int = 12288
+    """Largest mini-batch [samples]: ``num_mini_batches = max(min_mini_batches, ceil(samples / mini_batch_size))``
+    (at most one env per mini-batch). At 4096 envs x 24 steps: 8 mini-batches of 12288 samples; the paper's
+    1024 would make 96 per epoch."""
+    min_mini_batches: int = 4
+    """Fewest mini-batches per epoch, so small runs (CPU, 64 envs) still take several gradient steps."""
     value_loss_coef: float = 1.0
     """Value loss weight."""
     max_grad_norm: float = 1.0
     """Gradient-norm clip."""
-    schedule: str = "fixed"
-    """Learning-rate schedule: "fixed" or "adaptive" (KL-based)."""
+    schedule: str = "adaptive"
+    """Learning-rate schedule: "adaptive" (KL-based, rsl-rl's: x1.5 / 1.5 per mini-batch to hold desired_kl) or
+    "fixed". Adaptive because the mini-batches are 12x the paper's: a fixed 2e-4 would take 12x fewer steps."""
     desired_kl: float = 0.01
     """Target KL of the adaptive schedule."""
     use_clipped_value_loss: bool = True
@@ -44,6 +50,9 @@ class TrainCfg:
 
     policy: str = "mamba"
     """Actor-critic architecture (``--policy``)."""
+    shared_trunk: bool = True
+    """One backbone whose h_t feeds a policy head and a value head (the paper's model, trained by
+    ``SharedTrunkPPO``); False builds a separate critic with its own encoders and backbone."""
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     """Overrides of the model's constructor arguments (sizes, token count...)."""
     num_steps_per_env: int = 24
@@ -72,7 +81,8 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
 
     p = cfg.ppo
     samples = num_envs * cfg.num_steps_per_env
-    actor, critic = model_cfgs(cfg.policy, **cfg.policy_kwargs)
+    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk, **cfg.policy_kwargs)
+    num_mini_batches = min(num_envs, max(p.min_mini_batches, math.ceil(samples / p.mini_batch_size)))
     return {
         "num_steps_per_env": cfg.num_steps_per_env,
         "save_interval": cfg.save_interval,
@@ -81,14 +91,14 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
         "check_for_nan": True,
         "obs_groups": {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]},
         "algorithm": {
-            "class_name": "PPO",
+            "class_name": algorithm,
             "gamma": p.gamma,
             "lam": p.lam,
             "clip_param": p.clip_param,
             "entropy_coef": p.entropy_coef,
             "learning_rate": p.learning_rate,
             "num_learning_epochs": p.num_learning_epochs,
-            "num_mini_batches": max(1, samples // p.mini_batch_size),
+            "num_mini_batches": num_mini_batches,
             "value_loss_coef": p.value_loss_coef,
             "max_grad_norm": p.max_grad_norm,
             "schedule": p.schedule,

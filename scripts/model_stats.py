@@ -1,8 +1,9 @@
 """Efficiency report of a policy (the paper's Table 4): parameters, FLOPs per control step, memory and latency.
 
-    python scripts/model_stats.py --policy mamba [--tokens 64] [--num_envs 4096] [--ppo_update]
+    python scripts/model_stats.py --policy mamba [--tokens 64] [--num_envs 4096] [--ppo_update] [--separate]
 
-Reports, on the current device: parameters of actor and critic; FLOPs of one control step per env
+The model is the default shared trunk (policy and value heads on one backbone); ``--separate`` measures a
+separate critic backbone instead. Reports, on the current device: parameters of actor and critic; FLOPs of one control step per env
 (matmuls/convs counted by torch's FlopCounterMode plus the scan, counted analytically); latency and peak memory
 of an actor+critic rollout step for --num_envs envs with carried state; latency and peak memory of a training
 mini-batch (fwd+bwd of actor and critic over --train_trajectories padded 24-step trajectories); the size of the
@@ -12,6 +13,7 @@ stored hidden states; and with --ppo_update, the wall time of a full rsl-rl PPO 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import sys
@@ -24,7 +26,7 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from loco_warp.cli import UserError, positive_int, run_main
-from loco_warp.models import POLICIES, model_cfgs
+from loco_warp.models import POLICIES, SharedValueHead, model_cfgs
 from loco_warp.runner import configure_torch
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl
 
@@ -35,15 +37,17 @@ def _obs(n, device, t=None):
                        "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
 
 
-def _build(policy, tokens, n, device, scan_impl="auto"):
+def _build(policy, tokens, n, device, scan_impl="auto", shared=True):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
-    actor_cfg, critic_cfg = model_cfgs(policy, num_tokens=tokens, **kw)
+    actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=shared, num_tokens=tokens, **kw)
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
     obs = _obs(n, device)
     cls, cfg = resolve_class(actor_cfg)
     actor = cls(obs, groups, "actor", 12, **cfg).to(device)
     cls, cfg = resolve_class(critic_cfg)
     critic = cls(obs, groups, "critic", 1, **cfg).to(device)
+    if shared:
+        critic.attach(actor)
     return actor, critic
 
 
@@ -78,6 +82,11 @@ def _flops_per_step(model):
     from torch.utils.flop_counter import FlopCounterMode
 
     obs = _obs(1, "cpu")
+    if isinstance(model, SharedValueHead):  # the head alone: its trunk is the actor's, counted there
+        head = copy.deepcopy(model.head).cpu()
+        with torch.no_grad(), FlopCounterMode(display=False) as fc:
+            head(torch.zeros(1, model.in_dim))
+        return fc.get_total_flops()
     m = model.clone_for_export() if hasattr(model, "clone_for_export") else model
     with torch.no_grad(), FlopCounterMode(display=False) as fc:
         m(obs)
@@ -92,8 +101,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--policy", default="mamba", help=", ".join(POLICIES))
     p.add_argument("--tokens", type=int, default=64, choices=[32, 64, 256], help="visual tokens")
-    p.add_argument("--num_envs", type=positive_int, default=4096)
-    p.add_argument("--train_trajectories", type=positive_int, default=1024, help="trajectories per mini-batch")
+    p.add_argument("--num_envs", type=positive_int, default=None, help="rollout batch (default 4096 GPU, 64 CPU)")
+    p.add_argument("--train_trajectories", type=positive_int, default=None,
+                   help="trajectories per training mini-batch (default 512 = 12288 samples on GPU, 16 on CPU)")
+    p.add_argument("--separate", action="store_true", help="separate critic backbone instead of the shared trunk")
     p.add_argument("--steps", type=positive_int, default=24, help="steps per trajectory")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--repeats", type=positive_int, default=10)
@@ -107,12 +118,20 @@ def main() -> None:
     if args.policy not in POLICIES:
         raise UserError(f"unknown policy '{args.policy}'; available: {', '.join(POLICIES)}")
     dev = args.device
-    n = args.num_envs
-    actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl)
+    on_gpu = dev.startswith("cuda")
+    n = args.num_envs or (4096 if on_gpu else 64)
+    args.num_envs = n
+    args.train_trajectories = args.train_trajectories or (512 if on_gpu else 16)
+    shared = not args.separate
+    print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
+          flush=True)
+    actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
-    report = {"policy": args.policy, "tokens": args.tokens, "scan_impl": args.scan_impl, "device": name}
+    report = {"policy": args.policy, "shared_trunk": shared, "tokens": args.tokens, "scan_impl": args.scan_impl,
+              "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
+    report["params_total"] = report["params_actor"] + report["params_critic"]
     report["flops_per_step_actor"] = _flops_per_step(actor)
     report["flops_per_step_critic"] = _flops_per_step(critic)
 
@@ -123,6 +142,7 @@ def main() -> None:
             actor(obs, stochastic_output=True)
             critic(obs)
 
+    print("timing the rollout step...", flush=True)
     report["rollout_ms"] = _timed(rollout, dev, args.repeats)
     report["rollout_peak_gib"] = _peak(rollout, dev)
 
@@ -130,7 +150,7 @@ def main() -> None:
     tobs = _obs(b, dev, t)
     masks = torch.ones(t, b, dtype=torch.bool, device=dev)
     hs_a = actor.backbone.zero_state(b, dev) if actor.is_recurrent else None
-    hs_c = critic.backbone.zero_state(b, dev) if critic.is_recurrent else None
+    hs_c = critic.backbone.zero_state(b, dev) if critic.is_recurrent else None  # the shared head keeps none
 
     def train_step():
         if actor.is_recurrent:
@@ -144,6 +164,7 @@ def main() -> None:
         loss.backward()
 
     report["train_minibatch"] = f"{b} trajectories x {t} steps"
+    print(f"timing a training mini-batch ({b} trajectories x {t} steps)...", flush=True)
     report["train_minibatch_ms"] = _timed(train_step, dev, max(1, args.repeats // 2))
     report["train_minibatch_peak_gib"] = _peak(train_step, dev)
     if args.profile:
@@ -152,7 +173,8 @@ def main() -> None:
     if actor.is_recurrent:
         report.update(_scan_bench(actor, b, t, dev))
         per_env_step = sum(h.numel() for h in actor.backbone.zero_state(1, "cpu")) * 4  # bytes, [L, 1, D] each
-        report["stored_hidden_gib_actor_critic"] = 2 * per_env_step * n * t / 2**30
+        copies = 1 if shared else 2
+        report["stored_hidden_gib_actor_critic"] = copies * per_env_step * n * t / 2**30
 
     if args.ppo_update:
         report.update(_ppo_update(actor, critic, n, t, dev, args))
@@ -203,17 +225,16 @@ def _scan_bench(model, b, t, dev):
 
 
 def _ppo_update(actor, critic, n, t, dev, args):
-    from rsl_rl.algorithms import PPO
     from rsl_rl.storage import RolloutStorage
 
-    cfg = TrainCfg(policy=args.policy)
+    cfg = TrainCfg(policy=args.policy, shared_trunk=not args.separate)
     if args.mini_batch_size:
         cfg.ppo.mini_batch_size = args.mini_batch_size
     alg_cfg = dict(to_rsl_rl(cfg, n)["algorithm"])
-    alg_cfg.pop("class_name")
+    alg_class = resolve_class({"class_name": alg_cfg.pop("class_name")})[0]
     obs = _obs(n, dev)
     storage = RolloutStorage("rl", n, t, obs, [12], dev)
-    alg = PPO(actor, critic, storage, device=dev, **alg_cfg)
+    alg = alg_class(actor, critic, storage, device=dev, **alg_cfg)
     alg.train_mode()
     g = torch.Generator(device=dev).manual_seed(0)
     with torch.inference_mode():

@@ -11,12 +11,13 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout too
 
 from loco_warp.cli import (
-    latest_checkpoint,
-    load_checkpoint,
+    UserError,
+    find_checkpoint,
     make_parser,
     new_run_dir,
+    non_negative_int,
     positive_int,
-    resolve_checkpoint,
+    run_config_of,
     run_main,
 )
 from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner, save_run_config
@@ -32,22 +33,33 @@ def main() -> None:
     p.add_argument("--log_root", default="logs", help="root of the default run folders")
     p.add_argument("--resume", action="store_true", help="start from the latest checkpoint of this task")
     p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder to start from")
+    p.add_argument("--keep_checkpoints", type=non_negative_int, default=5, metavar="K",
+                   help="keep the newest K checkpoints of the run, delete older ones (0: keep all)")
     args = p.parse_args()
 
     spec, env_cfg, train_cfg = build_configs(args)
-    resume_path = None
-    if args.checkpoint:
-        resume_path = resolve_checkpoint(args.checkpoint)
-    elif args.resume:
-        resume_path = latest_checkpoint(args.log_root, spec.name)
-    ckpt = load_checkpoint(resume_path) if resume_path else None  # fail before building the env
+    resume_path = ckpt = None
+    if args.checkpoint or args.resume:  # read and check the checkpoint before building the env
+        resume_path, ckpt = find_checkpoint(args.checkpoint, args.log_root, spec.name)
+        saved_policy = (run_config_of(resume_path) or {}).get("policy")
+        if saved_policy and saved_policy != train_cfg.policy:
+            raise UserError(f"checkpoint '{resume_path}' was trained with --policy {saved_policy}, this run uses "
+                            f"--policy {train_cfg.policy}")
 
-    log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)
-    env = make_env(env_cfg)
-    runner, rsl_cfg = make_runner(env, train_cfg, log_dir, args.run_name or "")
-    if ckpt is not None:
-        load_into_runner(runner, resume_path, ckpt, load_optimizer=True)
-        print(f"resumed from {resume_path}")
+    existed = bool(args.log_dir) and os.path.isdir(args.log_dir)
+    log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)  # never an old run's folder
+    try:
+        env = make_env(env_cfg)
+        runner, rsl_cfg = make_runner(env, train_cfg, log_dir, args.run_name or "",
+                                      keep_checkpoints=args.keep_checkpoints)
+        if ckpt is not None:
+            load_into_runner(runner, resume_path, ckpt, load_optimizer=True)
+            print(f"resumed from {resume_path} (iteration {runner.current_learning_iteration}, "
+                  f"env step counter {env.common_step_counter}, mean terrain row {env.tile_row.float().mean():.2f})")
+    except BaseException:
+        if not existed and os.path.isdir(log_dir) and not os.listdir(log_dir):
+            os.rmdir(log_dir)  # leave no empty run folder behind a refused start
+        raise
     save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg)
     print(f"task {spec.name} | {env.num_envs} envs on {env.device} | policy {train_cfg.policy} | logs {log_dir}")
     runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)

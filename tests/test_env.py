@@ -100,17 +100,6 @@ def test_domain_randomization_in_range(env):
     assert torch.allclose(mu, env.friction[:, None].expand_as(mu))
 
 
-def test_paper_reward_on_hand_set_state(env):
-    env.sim.joint_qd[:, 0] = torch.tensor([1.0, 0.5, 0.0, -0.2])
-    tau = torch.zeros(4, 12)
-    tau[:, 0] = torch.tensor([0.0, 10.0, 2.0, 1.0])
-    env.sim.actuator_force[:] = tau
-    r = env._compute_rewards()
-    expected = torch.tensor([1.0, 0.5, 0.0, -0.2]) - 0.005 * tau.pow(2).sum(-1) + 0.1
-    assert torch.allclose(r, expected, atol=1e-5)
-    env._reset_envs(torch.ones(4, dtype=torch.bool))
-
-
 def test_nan_env_is_reset_and_counted(env):
     env.step(torch.zeros(4, 12))
     env.sim.joint_qd[2, 7] = float("nan")

@@ -67,8 +67,9 @@ def _obs(n, seed=0):
 
 
 def _model(policy="mamba", role="actor", n=4, **kw):
-    actor_cfg, critic_cfg = model_cfgs(policy, d_model=32, num_tokens=32, proprio_hidden=(32,), head_hidden=(32,),
-                                       **kw)
+    # Separate critic: a full TokenModel with a scalar output (the shared value head has tests of its own).
+    actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=False, d_model=32, num_tokens=32,
+                                          proprio_hidden=(32,), head_hidden=(32,), **kw)
     cls, cfg = resolve_class(actor_cfg if role == "actor" else critic_cfg)
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
     return cls(_obs(n), groups, role, 12 if role == "actor" else 1, **cfg)

@@ -12,6 +12,7 @@ import torch
 from conftest import ROOT, make_env
 
 from loco_warp.config import EnvCfg, TerrainCfg
+from loco_warp.mdp import reward_terms
 from loco_warp.registry import get_task, list_tasks, register_task
 from loco_warp.terrain import Terrain, rugged_blocks
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl
@@ -36,11 +37,12 @@ def test_every_task_builds_steps_and_has_consistent_configs(name):
     for play in (False, True):
         cfg = spec.make_env_cfg(play=play)
         assert isinstance(cfg, EnvCfg) and cfg.task == name
-        assert cfg.rewards, "a task needs reward terms"
+        assert reward_terms(cfg.reward_preset, cfg.rewards), "a task needs reward terms"
     train = spec.make_train_cfg()
     assert isinstance(train, TrainCfg)
     rsl = to_rsl_rl(train, 4)
     assert rsl["actor"]["class_name"] == "loco_warp.models:TokenModel"
+    assert rsl["algorithm"]["class_name"] == "loco_warp.models:SharedTrunkPPO"  # the paper's shared trunk
     assert spec.make_env_cfg() is not spec.make_env_cfg()  # factories give fresh objects
     env = make_env(name, 4)
     for _ in range(5):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from .actor_critic import DepthTokenizer, TokenModel
 from .distributions import TanhGaussianDistribution
+from .shared import SharedTrunkPPO, SharedValueHead
 
 POLICIES: dict[str, dict] = {
     "mamba": {"backbone": "mamba"},
@@ -29,14 +30,22 @@ _CLASS = "loco_warp.models:TokenModel"
 _DIST = {"class_name": "loco_warp.models:TanhGaussianDistribution", "init_std": 0.6}
 
 
-def model_cfgs(policy: str, **overrides) -> tuple[dict, dict]:
-    """rsl-rl ``actor`` and ``critic`` config dicts for ``policy`` (critic: same structure, scalar value)."""
+def model_cfgs(policy: str, shared_trunk: bool = True, **overrides) -> tuple[dict, dict, str]:
+    """rsl-rl ``actor`` and ``critic`` config dicts for ``policy`` and the algorithm class to train them.
+
+    ``shared_trunk`` (the paper's model): the critic is a value head on the actor's trunk, trained by
+    :class:`SharedTrunkPPO`. Otherwise the critic is a second, separate TokenModel (same structure, scalar
+    output) and rsl-rl's plain ``PPO`` trains both.
+    """
     if policy not in POLICIES:
         raise KeyError(f"unknown policy '{policy}'; available: {', '.join(POLICIES)}")
     base = {"class_name": _CLASS, **POLICIES[policy], **overrides}
     actor = {**base, "distribution_cfg": dict(_DIST)}
-    critic = dict(base)
-    return actor, critic
+    if shared_trunk:
+        critic = {**base, "class_name": "loco_warp.models:SharedValueHead"}
+        return actor, critic, "loco_warp.models:SharedTrunkPPO"
+    return actor, dict(base), "PPO"
 
 
-__all__ = ["POLICIES", "DepthTokenizer", "TanhGaussianDistribution", "TokenModel", "model_cfgs"]
+__all__ = ["POLICIES", "DepthTokenizer", "SharedTrunkPPO", "SharedValueHead", "TanhGaussianDistribution",
+           "TokenModel", "model_cfgs"]

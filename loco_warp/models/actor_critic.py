@@ -64,6 +64,16 @@ class DepthTokenizer(nn.Module):
         return x.flatten(2).transpose(1, 2)  # [B, T_v, d]
 
 
+def select_groups(obs: TensorDict, groups: list[str], use_proprio: bool, use_depth: bool):
+    """(proprio group name, depth group name) among ``groups``: the first 1-D ``[N, D]`` and the first image
+    ``[N, C, H, W]`` group, or None where unused or absent."""
+    proprio = next((g for g in groups if obs[g].dim() == 2), None) if use_proprio else None
+    depth = next((g for g in groups if obs[g].dim() == 4), None) if use_depth else None
+    if proprio is None and depth is None:
+        raise ValueError(f"no usable observation group in {groups}")
+    return proprio, depth
+
+
 class TokenModel(nn.Module):
     """rsl-rl model (actor or critic) over proprio + depth tokens; see the module docstring."""
 
@@ -94,11 +104,7 @@ class TokenModel(nn.Module):
         super().__init__()
         if backbone not in ("mamba", "transformer", "concat", "mlp"):
             raise ValueError(f"unknown backbone '{backbone}'")
-        groups = obs_groups[obs_set]
-        self.proprio_key = next((g for g in groups if obs[g].dim() == 2), None) if use_proprio else None
-        self.depth_key = next((g for g in groups if obs[g].dim() == 4), None) if use_depth else None
-        if self.proprio_key is None and self.depth_key is None:
-            raise ValueError(f"model '{obs_set}' has no usable observation group in {groups}")
+        self.proprio_key, self.depth_key = select_groups(obs, obs_groups[obs_set], use_proprio, use_depth)
         self.backbone_type = backbone
         self.is_recurrent = backbone == "mamba"
         self.checkpoint_layers = checkpoint_layers
@@ -143,7 +149,11 @@ class TokenModel(nn.Module):
         if self.distribution is not None:  # small initial actions
             nn.init.normal_(self.head[-1].weight, std=0.01)
             nn.init.zeros_(self.head[-1].bias)
+        self.feature_dim = pooled
+        """Width F of the pooled feature h_t."""
         self.hidden_state: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._share_features = False
+        self._feature_cache = None
 
     # ---------------------------------------------------------------------------------------------
     def _tokens(self, proprio: torch.Tensor | None, depth: torch.Tensor | None) -> torch.Tensor:
@@ -190,19 +200,27 @@ class TokenModel(nn.Module):
             out = tok
         return self._pool(out), state
 
-    def forward(self, obs: TensorDict, masks=None, hidden_state=None, stochastic_output: bool = False):
-        if masks is None:  # rollout / inference: one step per env
+    def trunk(self, obs: TensorDict, masks=None, hidden_state=None, advance: bool = True) -> torch.Tensor:
+        """Pooled feature h_t of every sample, before any head.
+
+        Rollout (``masks is None``): ``[N, F]``; a recurrent model starts from its carried state and, if
+        ``advance``, carries the new one (a new tensor, never in place). Update (``masks [T, B]``): a recurrent
+        model scans the padded trajectories ``[T, B, ...]`` from ``hidden_state`` and returns padded ``[T, B, F]``;
+        a non-recurrent one drops the padding first and returns ``[K, F]`` (K valid samples).
+        """
+        if masks is None:
             p, dep = self._inputs(obs, 1)
+            if not self.is_recurrent:
+                return self.features(p, dep)[0]
             b = (p if p is not None else dep).shape[0]
-            if self.is_recurrent:
-                state = self.hidden_state
-                if state is None or state[0].shape[1] != b:
-                    state = self.backbone.zero_state(b, (p if p is not None else dep).device)
-                feat, self.hidden_state = self.features(p, dep, state)
-            else:
-                feat, _ = self.features(p, dep)
-            y = self.head(feat)
-        elif self.is_recurrent:  # update: padded trajectories [T, B_traj, ...] from the stored start states
+            state = self.hidden_state
+            if state is None or state[0].shape[1] != b:
+                state = self.backbone.zero_state(b, (p if p is not None else dep).device)
+            feat, new_state = self.features(p, dep, state)
+            if advance:
+                self.hidden_state = new_state
+            return feat
+        if self.is_recurrent:  # padded trajectories [T, B_traj, ...] from the stored start states
             t, b = masks.shape
             p, dep = self._inputs(obs, 2)
             tok = self._tokens(p, dep).view(t, b, self.seq_len, self.d_model)
@@ -210,16 +228,20 @@ class TokenModel(nn.Module):
             # Layer checkpointing is for GPU memory; on the CPU it would only add ~20% recompute.
             out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers and seq.is_cuda)
             out = out.view(b, t, self.seq_len, self.d_model).transpose(0, 1).reshape(t * b, self.seq_len, -1)
-            y = self.head(self._pool(out)).view(t, b, -1)
-            y = unpad_trajectories(y, masks)
-        else:  # non-recurrent model handed padded trajectories
-            obs = unpad_trajectories(obs, masks)
-            lead = obs.batch_dims
-            p, dep = self._inputs(obs, lead)
-            feat, _ = self.features(p, dep)
-            y = self.head(feat)
-            if lead == 2:
-                y = y.view(*obs.batch_size, -1)
+            return self._pool(out).view(t, b, -1)
+        obs = unpad_trajectories(obs, masks)  # non-recurrent model handed padded trajectories
+        p, dep = self._inputs(obs, obs.batch_dims)
+        return self.features(p, dep)[0]
+
+    def unpad(self, y: torch.Tensor, masks) -> torch.Tensor:
+        """Head outputs of :meth:`trunk` features -> one row per valid sample."""
+        return unpad_trajectories(y, masks) if masks is not None and self.is_recurrent else y
+
+    def forward(self, obs: TensorDict, masks=None, hidden_state=None, stochastic_output: bool = False):
+        feat = self.trunk(obs, masks, hidden_state)
+        if self._share_features:  # a SharedValueHead reads these instead of running the trunk again
+            self._feature_cache = (obs, masks, feat)
+        y = self.unpad(self.head(feat), masks)
         if self.distribution is not None:
             if stochastic_output:
                 self.distribution.update(y)
@@ -285,6 +307,9 @@ class TokenModel(nn.Module):
         return OnnxPolicy(self)
 
     def clone_for_export(self) -> TokenModel:
+        cache, self._feature_cache = self._feature_cache, None
         m = copy.deepcopy(self).cpu().eval()
+        self._feature_cache = cache
         m.hidden_state = None
+        m._share_features = False
         return m

@@ -1,7 +1,6 @@
 """Config factories of the dynamic_obstacle task."""
 
 from loco_warp.config import EnvCfg, ObstacleCfg
-from loco_warp.mdp import paper_rewards
 from loco_warp.train_cfg import TrainCfg
 
 
@@ -13,7 +12,6 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
             num_obstacles=16, x_range=(1.5, 30.0), y_range=(-1.5, 1.5), density=(0.25, 1.0),
             density_ramp_iterations=1000, speed=(0.2, 1.0),
         ),
-        rewards=paper_rewards(),
     )
     if play:
         cfg.obstacles.density = (1.0, 1.0)

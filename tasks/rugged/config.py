@@ -1,7 +1,6 @@
 """Config factories of the rugged task."""
 
 from loco_warp.config import EnvCfg, TerrainCfg
-from loco_warp.mdp import paper_rewards
 from loco_warp.terrain import rugged_blocks
 from loco_warp.train_cfg import TrainCfg
 
@@ -13,7 +12,7 @@ def make_terrain_cfg() -> TerrainCfg:
 
 
 def make_env_cfg(play: bool = False) -> EnvCfg:
-    cfg = EnvCfg(task="rugged", terrain=make_terrain_cfg(), rewards=paper_rewards())
+    cfg = EnvCfg(task="rugged", terrain=make_terrain_cfg())
     if play:  # evaluate on every difficulty, without promotion/demotion
         cfg.terrain.curriculum = False
     return cfg

@@ -1,7 +1,6 @@
 """Config factories of the thin_obstacle task."""
 
 from loco_warp.config import EnvCfg, ObstacleCfg
-from loco_warp.mdp import paper_rewards
 from loco_warp.train_cfg import TrainCfg
 
 
@@ -19,7 +18,6 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
             density=(0.25, 1.0),
             density_ramp_iterations=1000,
         ),
-        rewards=paper_rewards(),
     )
     if play:
         cfg.obstacles.density = (1.0, 1.0)  # evaluate at the full target density

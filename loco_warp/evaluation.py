@@ -1,0 +1,352 @@
+"""Evaluation of trained policies (scripts/evaluate.py) and learning curves from tensorboard logs (scripts/plot.py).
+
+Episode accounting (:class:`EpisodeRecorder`): ``E`` episodes over ``n`` envs are split into fixed per-env quotas
+(``E // n``, plus one for the first ``E % n`` envs). Each env counts its first ``quota`` consecutive episodes,
+starting with the fresh episode it begins with at construction; later episodes of an env that reached its quota
+are ignored, and the rollout stops once every env has. So exactly ``E`` episodes are reported, each ran to its end
+(a termination or the time-out), none is counted twice, and which episodes count does not depend on how they end
+(stopping at the first ``E`` finished episodes would favour short ones).
+
+Standard deviations are population ones (ddof=0): over episodes for one run, over the runs' means for several.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+METRICS = {
+    "return": "episode return (sum of rewards)",
+    "distance": "progress along +x at the episode end [m]",
+    "collisions": "control steps with robot-obstacle contact per episode, over episodes that met an obstacle",
+    "fall": "fall rate (episodes ended by a fall)",
+    "speed": "mean forward speed, distance / (length * control_dt) [m/s]",
+    "length": "episode length [control steps]",
+    "met_obstacle": "fraction of episodes that met an obstacle (collided or came within 0.3 m of its front face)",
+    "stuck": "fraction of episodes ended as stuck",
+    "time_out": "fraction of episodes that reached the time-out",
+    "nan": "fraction of episodes ended by a NaN / solver-overflow reset",
+}
+"""Per-episode metrics of an evaluation summary, in table order."""
+
+TABLE_COLUMNS = {
+    "return": "return",
+    "distance": "distance [m]",
+    "collisions": "collisions / ep (met)",
+    "fall": "fall rate",
+    "speed": "speed [m/s]",
+    "length": "length [steps]",
+    "met_obstacle": "met obstacle",
+}
+"""Metric -> column header of the printed / markdown tables (all metrics are in the JSON)."""
+
+RATES = ("fall", "met_obstacle", "stuck", "time_out", "nan")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Episode accounting
+def episode_quotas(episodes: int, num_envs: int) -> torch.Tensor:
+    """``[num_envs]`` long: episodes counted per env, summing to ``episodes``."""
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes and num_envs must be >= 1, got {episodes} and {num_envs}")
+    q = torch.full((num_envs,), episodes // num_envs, dtype=torch.long)
+    q[: episodes % num_envs] += 1
+    return q
+
+
+class EpisodeRecorder:
+    """Collects the per-env end-of-episode values of ``extras["episodes"]`` up to each env's quota.
+
+    Batched: :meth:`add` writes with masks on the device; the only host sync is the ``complete`` check, once per
+    call (the env already syncs on steps where an episode ends).
+    """
+
+    def __init__(self, quotas: torch.Tensor, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.quota = quotas.to(self.device, torch.long)  # [N]
+        self.num_envs = int(self.quota.numel())
+        self.max_quota = int(self.quota.max())
+        self.count = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)  # [N] episodes counted
+        self.values: dict[str, torch.Tensor] = {}  # key -> [N, max_quota] float64
+        self._rows = torch.arange(self.num_envs, device=self.device)
+        self.complete = bool((self.count >= self.quota).all())
+
+    def add(self, episodes: dict[str, torch.Tensor]) -> None:
+        """Record one env step's ``{"done": [N] bool, key: [N] values}``; entries where ``done`` is set end an
+        episode. Keys must stay the same from call to call."""
+        done = episodes["done"].to(self.device).bool().view(-1)
+        if done.numel() != self.num_envs:
+            raise ValueError(f"done has {done.numel()} entries, expected {self.num_envs}")
+        take = done & (self.count < self.quota)
+        slot = self.count.clamp(max=self.max_quota - 1)
+        for key, value in episodes.items():
+            if key == "done":
+                continue
+            buf = self.values.get(key)
+            if buf is None:
+                if self.count.any():
+                    raise ValueError(f"episode value '{key}' appeared after the first episodes were recorded")
+                buf = self.values[key] = torch.full((self.num_envs, self.max_quota), math.nan, dtype=torch.float64,
+                                                    device=self.device)
+            v = value.to(self.device, torch.float64).view(-1)
+            buf[self._rows, slot] = torch.where(take, v, buf[self._rows, slot])
+        self.count += take.long()
+        self.complete = bool((self.count >= self.quota).all())
+
+    def result(self) -> dict[str, np.ndarray]:
+        """Per-episode arrays, env-major (env 0's episodes in order, then env 1's, ...), plus ``env`` and
+        ``index`` (the episode's number within its env, from 0)."""
+        if not self.complete:
+            raise RuntimeError("not every env reached its episode quota yet")
+        keep = torch.arange(self.max_quota, device=self.device)[None, :] < self.quota[:, None]  # [N, Q]
+        out = {k: v[keep].cpu().numpy() for k, v in self.values.items()}
+        out["env"] = self._rows[:, None].expand_as(keep)[keep].cpu().numpy()
+        out["index"] = torch.arange(self.max_quota, device=self.device)[None, :].expand_as(keep)[keep].cpu().numpy()
+        return out
+
+
+def run_episodes(env, policy: Callable, episodes: int) -> dict[str, np.ndarray]:
+    """Roll ``policy`` (obs -> actions; its ``reset(dones)`` is called after every step) in a freshly built
+    ``env`` until exactly ``episodes`` episodes ended (see the module docstring). Returns the per-episode arrays of
+    :meth:`EpisodeRecorder.result`: the env's ``extras["episodes"]`` values plus ``time_out``."""
+    if bool((env.episode_length_buf != 0).any()):
+        raise ValueError("run_episodes needs an env whose episodes all just started (a freshly built env)")
+    rec = EpisodeRecorder(episode_quotas(episodes, env.num_envs), env.device)
+    limit = rec.max_quota * int(env.max_episode_length)  # every episode ends by its time-out
+    obs = env.get_observations()
+    steps = 0
+    with torch.inference_mode():
+        while not rec.complete:
+            if steps >= limit:
+                raise RuntimeError(f"episodes still running after {steps} steps (time-out {env.max_episode_length})")
+            obs, _, dones, extras = env.step(policy(obs))
+            policy.reset(dones)
+            steps += 1
+            ep = extras.get("episodes")
+            if ep is not None:
+                rec.add({**ep, "time_out": extras["time_outs"]})
+    return rec.result()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Summaries
+def _stat(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(x.mean()), "std": float(x.std()), "n": int(x.size)}
+
+
+def summarize(per_episode: dict[str, np.ndarray], control_dt: float) -> dict[str, dict]:
+    """Per-run summary: ``metric -> {"mean", "std", "n"}`` over episodes (see :data:`METRICS`); ``collisions``
+    over the episodes that met an obstacle only (``n`` of them; mean ``None`` when there are none)."""
+    length = per_episode["length"]
+    speed = per_episode["distance"] / (np.maximum(length, 1) * control_dt)
+    met = per_episode["met_obstacle"] > 0.5
+    out = {}
+    for key in METRICS:
+        if key == "speed":
+            out[key] = _stat(speed)
+        elif key == "collisions":
+            out[key] = _stat(per_episode["collisions"][met])
+        elif key in per_episode:
+            out[key] = _stat(per_episode[key] > 0.5 if key in RATES else per_episode[key])
+    return out
+
+
+def aggregate(summaries: Sequence[dict[str, dict]]) -> dict[str, dict]:
+    """Mean +- std over runs of the per-run means (runs without a value, e.g. no episode met an obstacle, are
+    left out of that metric); ``n`` = runs used."""
+    keys = dict.fromkeys(k for s in summaries for k in s)
+    return {k: _stat([s[k]["mean"] for s in summaries if k in s and s[k]["mean"] is not None]) for k in keys}
+
+
+def _fmt(stat: dict | None, key: str, pm: bool) -> str:
+    if not stat or stat["mean"] is None:
+        return "-"
+    digits = 3 if key in RATES else 2
+    text = f"{stat['mean']:.{digits}f}"
+    return text + (f" ± {stat['std']:.{digits}f}" if pm else "")
+
+
+def markdown_table(rows: Iterable[dict], label_cols: dict[str, str], rate_pm: bool) -> str:
+    """Markdown table: ``label_cols`` (row key -> header) then one column per :data:`TABLE_COLUMNS` metric of
+    ``row["summary"]``; rates get a ``±`` part only when ``rate_pm`` (std over runs, not over episodes)."""
+    head = [*label_cols.values(), *TABLE_COLUMNS.values()]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" if i < len(label_cols) else "---:"
+                                                             for i in range(len(head))) + "|"]
+    for row in rows:
+        cells = [str(row[c]) for c in label_cols]
+        cells += [_fmt(row["summary"].get(k), k, rate_pm or k not in RATES) for k in TABLE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def evaluation_markdown(report: dict) -> str:
+    """The markdown of an evaluation report (the dict written as JSON by scripts/evaluate.py)."""
+    meta = report["meta"]
+    out = [f"# Evaluation ({meta['episodes']} episodes per run and task, seed {meta['seed']}, deterministic policy)",
+           "", "Per run (± = std over episodes; collisions over the episodes that met an obstacle):", ""]
+    labels = {"task": "task", "policy": "policy", "train_task": "trained on"}
+    out.append(markdown_table(report["runs"], {**labels, "run": "run", "episodes": "episodes"}, rate_pm=False))
+    if any(a["num_runs"] > 1 for a in report["aggregate"]):
+        out += ["", "Over runs (mean ± std of the per-run means):", ""]
+        out.append(markdown_table(report["aggregate"], {**labels, "num_runs": "runs"}, rate_pm=True))
+    return "\n".join(out) + "\n"
+
+
+def unique_paths(out_dir: str, stem: str, exts: Sequence[str]) -> list[str]:
+    """``out_dir/stem.ext`` for every ext, or ``stem_1``, ``stem_2``, ... so that none of them exists yet."""
+    i = 0
+    while True:
+        name = stem if i == 0 else f"{stem}_{i}"
+        paths = [os.path.join(out_dir, name + e) for e in exts]
+        if not any(os.path.exists(p) for p in paths):
+            return paths
+        i += 1
+
+
+def write_json(path: str, data: dict) -> None:
+    def default(o):
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        raise TypeError(type(o).__name__)
+
+    with open(path, "x") as f:  # "x": never overwrite
+        json.dump(data, f, indent=1, default=default)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Learning curves (tensorboard logs written by rsl-rl's logger: "Episode/<key>" of extras["log"] per iteration)
+CURVES = {
+    "Episode/return": "mean episode return",
+    "Episode/distance": "mean distance [m]",
+    "Episode/length": "mean episode length [steps]",
+    "Episode/term_fall": "fall rate",
+}
+"""Tensorboard tag -> panel title of the learning-curve figures."""
+
+
+def _is_run(path: str) -> bool:
+    return bool(glob.glob(os.path.join(path, "events.out.tfevents*")))
+
+
+def find_runs(paths: Sequence[str]) -> list[str]:
+    """Run folders (holding tensorboard event files) named by ``paths`` or found below them, in order."""
+    runs: list[str] = []
+    for p in paths:
+        if not os.path.isdir(p):
+            raise ValueError(f"'{p}' is not a folder")
+        found = [p] if _is_run(p) else sorted(d for d, _, _ in os.walk(p) if _is_run(d))
+        if not found:
+            raise ValueError(f"no tensorboard run (events.out.tfevents*) in or below '{p}'")
+        runs += [os.path.normpath(r) for r in found if os.path.normpath(r) not in runs]
+    return runs
+
+
+def read_run(run_dir: str) -> dict:
+    """A run's learning curves: ``{"task", "policy", "name", "curves": {tag: (env_steps, seconds, values)}}``.
+
+    The x axes: env-steps = (iteration + 1) * num_envs * num_steps_per_env (from ``config.json``; a resumed run
+    counts from its parent's iterations), seconds = wall-clock since this run's tensorboard writer started.
+    """
+    from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
+
+    cfg_path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(cfg_path):
+        raise ValueError(f"run '{run_dir}' has no config.json (needed for the env-steps axis)")
+    with open(cfg_path) as f:
+        cfg = json.load(f)
+    try:
+        per_iteration = int(cfg["env"]["num_envs"]) * int(cfg["rsl_rl"]["num_steps_per_env"])
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"'{cfg_path}' lacks env.num_envs or rsl_rl.num_steps_per_env") from None
+    acc = EventAccumulator(run_dir, size_guidance={SCALARS: 0})  # 0: keep every point
+    acc.Reload()
+    try:
+        start = acc.FirstEventTimestamp()
+    except ValueError:
+        start = None
+    tags = set(acc.Tags().get("scalars", []))
+    curves = {}
+    for tag in CURVES:
+        if tag not in tags:
+            continue
+        events = acc.Scalars(tag)
+        t0 = start if start is not None else events[0].wall_time
+        steps = np.array([(e.step + 1) * per_iteration for e in events], dtype=np.float64)
+        secs = np.array([e.wall_time - t0 for e in events], dtype=np.float64)
+        vals = np.array([e.value for e in events], dtype=np.float64)
+        order = np.argsort(steps, kind="stable")
+        curves[tag] = (steps[order], secs[order], vals[order])
+    return {"dir": run_dir, "task": cfg.get("task", "?"), "policy": cfg.get("policy", "?"),
+            "name": os.path.basename(os.path.normpath(run_dir)), "curves": curves}
+
+
+def group_runs(runs: Sequence[dict], by: str = "policy") -> dict[str, list[dict]]:
+    """``by="policy"``: runs of one task and policy form a group (seeds, drawn as mean +- std); ``"run"``: one
+    group per run."""
+    groups: dict[str, list[dict]] = {}
+    for r in runs:
+        key = f"{r['policy']} on {r['task']}" if by == "policy" else f"{r['name']} ({r['policy']} on {r['task']})"
+        groups.setdefault(key, []).append(r)
+    return groups
+
+
+def mean_band(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and population std of several ``(x, y)`` curves on the union of their x within the range they all
+    cover (linear interpolation); one curve comes back as is, with std 0."""
+    if len(series) == 1:
+        x, y = series[0]
+        return x, y, np.zeros_like(y)
+    lo = max(float(x[0]) for x, _ in series)
+    hi = min(float(x[-1]) for x, _ in series)
+    grid = np.unique(np.concatenate([x[(x >= lo) & (x <= hi)] for x, _ in series]))
+    if grid.size == 0:  # no common range: fall back to the longest curve
+        x, y = max(series, key=lambda s: s[0].size)
+        return x, y, np.zeros_like(y)
+    ys = np.stack([np.interp(grid, x, y) for x, y in series])
+    return grid, ys.mean(0), ys.std(0)
+
+
+def plot_curves(groups: dict[str, list[dict]], axis: str, path: str) -> None:
+    """One PNG with a panel per :data:`CURVES` tag against ``axis`` ("env_steps" or "wall_clock")."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    col = 0 if axis == "env_steps" else 1
+    tmax = max((float(c[1][-1]) for rs in groups.values() for r in rs for c in r["curves"].values()), default=0.0)
+    scale, unit = (3600.0, "h") if tmax > 7200 else (60.0, "min") if tmax > 120 else (1.0, "s")
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
+    for ax, (tag, title) in zip(axes.flat, CURVES.items(), strict=True):
+        for i, (label, runs) in enumerate(groups.items()):
+            series = [(r["curves"][tag][col], r["curves"][tag][2]) for r in runs if tag in r["curves"]]
+            if not series:
+                continue
+            x, mean, std = mean_band(series)
+            x = x if axis == "env_steps" else x / scale
+            color = f"C{i % 10}"
+            n = len(series)
+            ax.plot(x, mean, color=color, marker="." if x.size < 30 else None,
+                    label=f"{label} ({n} runs)" if n > 1 else label)
+            if n > 1:
+                ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.25, linewidth=0)
+        ax.set_title(title)
+        ax.set_xlabel("env-steps" if axis == "env_steps" else f"wall-clock [{unit}]")
+        ax.grid(alpha=0.3)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, f"no '{tag}' logged", ha="center", va="center", transform=ax.transAxes)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

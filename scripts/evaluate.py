@@ -1,0 +1,151 @@
+"""Evaluate trained policies: the deterministic policy over N full episodes per task, with the paper's metrics.
+
+    python scripts/evaluate.py --checkpoint RUN [RUN ...] [--task T ...] [--episodes 256] [--seed S] [--out DIR]
+
+Each RUN is a checkpoint file or a run folder (its newest checkpoint); without --checkpoint the newest run of
+the (first) --task under --log_root. --task defaults to the training task(s) saved in the runs' config.json; a
+checkpoint evaluates zero-shot on any task with the observation spaces it was trained with. Every episode runs
+to its end (termination or time-out) and exactly --episodes are counted per run and task (fixed per-env quotas,
+see loco_warp/evaluation.py). Reports mean +- std of return, distance [m], collisions per episode (over the
+episodes that met an obstacle, as the paper does), fall rate, speed [m/s] and episode length, per run and, for
+several runs of one policy (seeds), as mean +- std over runs. Writes eval.json (every episode's values too) and
+eval.md to --out (default: the first checkpoint's run folder), never overwriting: eval_1.json, ... instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from loco_warp.cli import UserError, make_parser, positive_int, run_main
+from loco_warp.env import resolve_device
+from loco_warp.evaluation import (
+    METRICS,
+    aggregate,
+    evaluation_markdown,
+    run_episodes,
+    summarize,
+    unique_paths,
+    write_json,
+)
+from loco_warp.runner import (
+    build_configs,
+    check_obs_compatible,
+    find_trained_policy,
+    load_into_runner,
+    make_env,
+    make_runner,
+)
+
+
+def _configs(args, task: str, checkpoint: str | None):
+    """(spec, env cfg, train cfg with the run's policy settings, checkpoint path, checkpoint, run config)."""
+    a = argparse.Namespace(**{**vars(args), "task": task, "checkpoint": checkpoint})
+    spec, env_cfg, train_cfg = build_configs(a, play=True)
+    path, ckpt, run_cfg = find_trained_policy(a, spec.name, train_cfg)
+    return spec, env_cfg, train_cfg, path, ckpt, run_cfg
+
+
+def main() -> None:
+    p = make_parser(__doc__)
+    task = p._option_string_actions["--task"]  # several tasks here, and no fixed default
+    task.nargs, task.default, task.help = "+", None, "tasks to evaluate on (default: the runs' training task)"
+    p.add_argument("--checkpoint", nargs="+", default=None, metavar="RUN", help="checkpoint files or run folders")
+    p.add_argument("--log_root", default="logs", help="where to look for the latest run without --checkpoint")
+    p.add_argument("--episodes", type=positive_int, default=256, help="episodes per run and task")
+    p.add_argument("--out", default=None, metavar="DIR", help="where eval.json / eval.md go")
+    args = p.parse_args()
+    try:
+        args.device = resolve_device(args.device)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if args.num_envs is None:
+        args.num_envs = min(args.episodes, 16 if args.device == "cpu" else 256)
+
+    # Resolve and load every checkpoint before building any env.
+    first_task = args.task[0] if args.task else "thin_obstacle"
+    sources = []
+    for c in args.checkpoint or [None]:
+        _, _, train_cfg, path, _, run_cfg = _configs(args, first_task, c)
+        sources.append({"path": path, "run_cfg": run_cfg, "policy": train_cfg.policy,
+                        "train_task": (run_cfg or {}).get("task", "?")})
+    if args.task:
+        tasks = args.task
+    else:
+        tasks = list(dict.fromkeys(s["train_task"] for s in sources))
+        if "?" in tasks:
+            raise UserError("a checkpoint has no config.json with its training task beside it; pass --task")
+    spaces = {str(((s["run_cfg"] or {}).get("obs_shapes"), (s["run_cfg"] or {}).get("num_actions")))
+              for s in sources if s["run_cfg"] and "obs_shapes" in s["run_cfg"]}
+    if len(spaces) > 1:
+        raise UserError(f"the checkpoints were trained with different observation spaces: {' vs '.join(spaces)}")
+    for task in tasks[1:]:  # fail before hours of evaluation on the first task (the first is checked below)
+        one = argparse.Namespace(**{**vars(args), "num_envs": 1})
+        _, env_cfg, _, path, _, run_cfg = _configs(one, task, sources[0]["path"])
+        env = make_env(env_cfg)
+        check_obs_compatible(path, run_cfg, env)
+        del env
+        gc.collect()
+
+    runs, seed = [], None
+    for task in tasks:
+        for src in sources:
+            spec, env_cfg, train_cfg, path, ckpt, run_cfg = _configs(args, task, src["path"])
+            seed = env_cfg.seed
+            env = make_env(env_cfg)
+            check_obs_compatible(path, run_cfg, env)
+            runner, _ = make_runner(env, train_cfg, log_dir=None)
+            load_into_runner(runner, path, ckpt, load_optimizer=False)
+            policy = runner.get_inference_policy(env.device)
+            t0 = time.time()
+            per_episode = run_episodes(env, policy, args.episodes)
+            seconds = time.time() - t0
+            run = os.path.basename(os.path.dirname(os.path.abspath(path)))
+            runs.append({
+                "task": spec.name, "policy": train_cfg.policy, "train_task": src["train_task"],
+                "run": f"{run}/{os.path.basename(path)}", "checkpoint": os.path.abspath(path),
+                "iteration": ckpt.get("iter"), "episodes": args.episodes, "num_envs": env.num_envs,
+                "control_dt": env.control_dt, "max_episode_length": env.max_episode_length,
+                "seconds": round(seconds, 2), "summary": summarize(per_episode, env.control_dt),
+                "per_episode": {k: v.tolist() for k, v in per_episode.items()},
+            })
+            s = runs[-1]["summary"]
+            print(f"{spec.name} | {train_cfg.policy} | {path}: {args.episodes} episodes in {seconds:.1f} s, "
+                  f"return {s['return']['mean']:.2f}, distance {s['distance']['mean']:.2f} m", flush=True)
+            del runner, policy, env
+            gc.collect()
+
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["task"], r["policy"], r["train_task"]), []).append(r)
+    report = {
+        "meta": {
+            "episodes": args.episodes, "seed": seed, "num_envs": args.num_envs, "device": args.device,
+            "overrides": args.set, "command": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "policy_output": "deterministic", "std": "population (ddof=0): over episodes per run, over runs' means",
+            "episode_selection": "per-env quotas of consecutive episodes from the env's start, every one complete",
+            "metrics": METRICS,
+        },
+        "runs": runs,
+        "aggregate": [{"task": t, "policy": pol, "train_task": tt, "num_runs": len(rs),
+                       "checkpoints": [r["checkpoint"] for r in rs],
+                       "summary": aggregate([r["summary"] for r in rs])} for (t, pol, tt), rs in groups.items()],
+    }
+    text = evaluation_markdown(report)
+    print(text)
+    out = args.out or os.path.dirname(os.path.abspath(sources[0]["path"]))
+    os.makedirs(out, exist_ok=True)
+    json_path, md_path = unique_paths(out, "eval", [".json", ".md"])
+    write_json(json_path, report)
+    with open(md_path, "x") as f:
+        f.write(text)
+    print(f"wrote {json_path} and {md_path}")
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,53 @@
+"""Learning curves from the tensorboard logs of training runs, as PNGs.
+
+    python scripts/plot.py RUN [RUN ...] [--out DIR] [--group policy|run]
+
+Each RUN is a run folder or a folder holding runs (e.g. logs/thin_obstacle). Writes two figures, each with four
+panels (mean episode return, mean distance [m], mean episode length [steps], fall rate):
+curves_env_steps.png against env-steps ((iteration + 1) x num_envs x num_steps_per_env) and
+curves_wall_clock.png against wall-clock since each run's start. With --group policy (default) runs of the same
+task and policy (seeds) are drawn as their mean with a +- std band; --group run draws every run on its own.
+--out defaults to the folder the runs have in common; existing files are kept (curves_env_steps_1.png, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from loco_warp.cli import UserError, _Parser, run_main
+from loco_warp.evaluation import find_runs, group_runs, plot_curves, read_run, unique_paths
+
+
+def main() -> None:
+    p = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run folders or folders holding runs")
+    p.add_argument("--out", default=None, metavar="DIR", help="where the PNGs go")
+    p.add_argument("--group", choices=("policy", "run"), default="policy",
+                   help="policy: mean +- std over the runs of one task and policy; run: one curve per run")
+    args = p.parse_args()
+    try:
+        runs = [read_run(r) for r in find_runs(args.runs)]
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    empty = [r["dir"] for r in runs if not r["curves"]]
+    for d in empty:
+        print(f"note: no episode statistics logged yet in {d}")
+    if len(empty) == len(runs):
+        raise UserError("none of the runs has logged episode statistics (Episode/return, ...) yet")
+    groups = group_runs([r for r in runs if r["curves"]], args.group)
+    out = args.out or os.path.commonpath([os.path.abspath(r["dir"]) for r in runs])
+    os.makedirs(out, exist_ok=True)
+    for label, rs in groups.items():
+        print(f"{label}: {len(rs)} run(s)")
+    for axis in ("env_steps", "wall_clock"):
+        (path,) = unique_paths(out, f"curves_{axis}", [".png"])
+        plot_curves(groups, axis, path)
+        print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,316 @@
+"""Evaluation (episode accounting, metrics, scripts/evaluate.py) and learning curves (scripts/plot.py)."""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from loco_warp.evaluation import (
+    EpisodeRecorder,
+    aggregate,
+    episode_quotas,
+    mean_band,
+    run_episodes,
+    summarize,
+    unique_paths,
+)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FAST = ["--set", "env.episode_length=40"]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Accounting on synthetic streams (no env)
+def test_quotas_sum_to_the_episodes_and_differ_by_at_most_one():
+    for e, n in [(7, 3), (6, 4), (4, 4), (3, 5), (256, 256), (1000, 16)]:
+        q = episode_quotas(e, n)
+        assert q.shape == (n,) and int(q.sum()) == e and int(q.max() - q.min()) <= 1
+
+
+def _synthetic_stream(num_envs, steps, seed):
+    """Random episode ends; each episode's value is a unique id env * 1000 + its number within the env."""
+    g = np.random.default_rng(seed)
+    done = g.random((steps, num_envs)) < 0.3
+    number = np.cumsum(done, axis=0) - done  # episode number at each step, per env
+    return done, number
+
+
+def test_recorder_counts_each_envs_first_episodes_exactly_once():
+    n, e = 3, 7
+    done, number = _synthetic_stream(n, 200, seed=0)
+    rec = EpisodeRecorder(episode_quotas(e, n))
+    quota = episode_quotas(e, n).numpy()
+    for t in range(done.shape[0]):
+        ids = torch.tensor(np.arange(n) * 1000 + number[t], dtype=torch.float32)
+        # Noise on the steps where an env is not done must never be recorded.
+        ids = torch.where(torch.tensor(done[t]), ids, torch.full_like(ids, -1.0))
+        rec.add({"done": torch.tensor(done[t]), "id": ids})
+        ended = np.cumsum(done[: t + 1], axis=0)[-1]
+        assert rec.complete == bool((ended >= quota).all())
+        if rec.complete:
+            break
+    assert rec.complete
+    out = rec.result()
+    assert len(out["id"]) == e
+    expected = [i * 1000 + k for i in range(n) for k in range(quota[i])]  # the first quota[i] episodes of env i
+    assert out["id"].tolist() == expected
+    assert out["env"].tolist() == [i for i in range(n) for _ in range(quota[i])]
+    assert out["index"].tolist() == [k for i in range(n) for k in range(quota[i])]
+
+
+def test_recorder_ignores_episodes_past_the_quota_and_refuses_early_results():
+    rec = EpisodeRecorder(episode_quotas(2, 2))
+    with pytest.raises(RuntimeError):
+        rec.result()
+    rec.add({"done": torch.tensor([True, False]), "x": torch.tensor([1.0, 9.0])})
+    rec.add({"done": torch.tensor([True, False]), "x": torch.tensor([2.0, 9.0])})  # env 0 past its quota
+    assert not rec.complete
+    rec.add({"done": torch.tensor([True, True]), "x": torch.tensor([3.0, 4.0])})
+    assert rec.complete and rec.result()["x"].tolist() == [1.0, 4.0]
+
+
+class _FakeEnv:
+    """Episodes of random lengths per env (no physics); it keeps the true length of every episode it ended, so the
+    test sees whether run_episodes reports whole episodes, each once."""
+
+    def __init__(self, num_envs, max_len=12, seed=0):
+        self.num_envs, self.device, self.max_episode_length = num_envs, "cpu", max_len
+        self.g = torch.Generator().manual_seed(seed)
+        self.episode_length_buf = torch.zeros(num_envs, dtype=torch.long)
+        self.target = self._draw()
+        self.number = torch.zeros(num_envs, dtype=torch.long)
+        self.ended: dict[tuple[int, int], int] = {}  # (env, episode number) -> length
+        self.steps = 0
+
+    def _draw(self):
+        return torch.randint(1, self.max_episode_length + 1, (self.num_envs,), generator=self.g)
+
+    def get_observations(self):
+        return torch.zeros(self.num_envs, 1)
+
+    def step(self, actions):
+        self.steps += 1
+        self.episode_length_buf += 1
+        dones = self.episode_length_buf >= self.target
+        extras = {"time_outs": dones & (self.target == self.max_episode_length)}
+        if dones.any():
+            for i in dones.nonzero().view(-1).tolist():
+                self.ended[(i, int(self.number[i]))] = int(self.episode_length_buf[i])
+            extras["episodes"] = {"done": dones, "length": self.episode_length_buf.clone(), "number": self.number}
+            self.number = self.number + dones.long()
+            self.episode_length_buf = torch.where(dones, 0, self.episode_length_buf)
+            self.target = torch.where(dones, self._draw(), self.target)
+        return self.get_observations(), torch.zeros(self.num_envs), dones, extras
+
+
+class _Policy:
+    def __init__(self):
+        self.resets = 0
+
+    def __call__(self, obs):
+        return obs
+
+    def reset(self, dones):
+        self.resets += 1
+
+
+def test_run_episodes_reports_whole_episodes_exactly_once():
+    env, policy = _FakeEnv(4, seed=3), _Policy()
+    out = run_episodes(env, policy, 10)
+    assert policy.resets == env.steps  # the policy's state is reset after every step
+    quota = episode_quotas(10, 4).tolist()
+    got = {(int(i), int(k)): int(n) for i, k, n in zip(out["env"], out["index"], out["length"], strict=True)}
+    assert len(got) == 10 and out["number"].tolist() == out["index"].tolist()
+    assert got == {(i, k): env.ended[(i, k)] for i in range(4) for k in range(quota[i])}  # whole lengths
+    assert all(bool(t) == (n == 12) for t, n in zip(out["time_out"], out["length"], strict=True))
+    # It stopped at the step where the last env reached its quota.
+    assert env.steps == max(sum(env.ended[(i, k)] for k in range(quota[i])) for i in range(4))
+
+
+def test_run_episodes_needs_fresh_episodes():
+    env = _FakeEnv(2)
+    env.step(None)
+    env.episode_length_buf[:] = 1
+    with pytest.raises(ValueError, match="freshly built"):
+        run_episodes(env, _Policy(), 2)
+
+
+def test_summary_counts_collisions_over_episodes_that_met_an_obstacle():
+    per = {
+        "return": np.array([1.0, 2.0, 3.0, 6.0]),
+        "distance": np.array([1.0, 2.0, 0.5, 4.0]),
+        "length": np.array([50.0, 100.0, 25.0, 200.0]),
+        "collisions": np.array([0.0, 4.0, 0.0, 8.0]),
+        "met_obstacle": np.array([0.0, 1.0, 1.0, 1.0]),
+        "fall": np.array([1.0, 0.0, 0.0, 0.0]),
+        "time_out": np.array([0.0, 0.0, 0.0, 1.0]),
+    }
+    s = summarize(per, control_dt=0.02)
+    assert s["collisions"]["mean"] == pytest.approx(4.0) and s["collisions"]["n"] == 3  # (4 + 0 + 8) / 3
+    assert s["collisions"]["std"] == pytest.approx(np.std([4.0, 0.0, 8.0]))
+    assert s["fall"]["mean"] == 0.25 and s["met_obstacle"]["mean"] == 0.75 and s["time_out"]["mean"] == 0.25
+    assert s["speed"]["mean"] == pytest.approx(1.0)  # every episode walked 1 m/s
+    assert s["return"]["mean"] == 3.0 and s["return"]["std"] == pytest.approx(np.std([1, 2, 3, 6]))
+    none = summarize({**per, "met_obstacle": np.zeros(4), "collisions": np.zeros(4)}, 0.02)
+    assert none["collisions"]["mean"] is None and none["collisions"]["n"] == 0
+
+
+def test_aggregate_is_mean_and_std_of_run_means():
+    a = {"return": {"mean": 1.0, "std": 5.0, "n": 4}, "collisions": {"mean": None, "std": None, "n": 0}}
+    b = {"return": {"mean": 3.0, "std": 5.0, "n": 4}, "collisions": {"mean": 2.0, "std": 1.0, "n": 2}}
+    agg = aggregate([a, b])
+    assert agg["return"] == {"mean": 2.0, "std": 1.0, "n": 2}
+    assert agg["collisions"] == {"mean": 2.0, "std": 0.0, "n": 1}
+
+
+def test_unique_paths_never_reuse_a_name(tmp_path):
+    assert unique_paths(str(tmp_path), "eval", [".json", ".md"]) == [str(tmp_path / "eval.json"),
+                                                                      str(tmp_path / "eval.md")]
+    (tmp_path / "eval.md").write_text("x")
+    assert unique_paths(str(tmp_path), "eval", [".json", ".md"])[0] == str(tmp_path / "eval_1.json")
+
+
+def test_mean_band_over_curves_with_different_x():
+    x, m, s = mean_band([(np.array([0.0, 2.0, 4.0]), np.array([0.0, 2.0, 4.0])),
+                         (np.array([1.0, 3.0]), np.array([3.0, 5.0]))])
+    assert x.tolist() == [1.0, 2.0, 3.0]  # the common range, on the union of the x values
+    assert m.tolist() == [2.0, 3.0, 4.0] and s.tolist() == [1.0, 1.0, 1.0]
+
+
+def test_met_obstacle_flags_episodes_that_reached_the_nearest_obstacle():
+    from conftest import make_env
+
+    from loco_warp.math_utils import quat_rotate
+
+    env = make_env("thin_obstacle", 3, play=True, domain_rand__enabled=False, camera__enabled=False)
+    n = env.num_envs
+    xform, half = env.sim.obstacle_state()  # [N, K, 7], [N, K, 3]
+    k = xform.shape[1]
+    # Front face = the smallest x over the 8 corners of each (rotated) box, nearest active one per env.
+    signs = torch.tensor([[a, b, c] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)], dtype=torch.float32)
+    offsets = quat_rotate(xform[:, :, None, 3:].expand(n, k, 8, 4).reshape(-1, 4),
+                          (signs * half[:, :, None, :]).reshape(-1, 3)).view(n, k, 8, 3)
+    front = (xform[:, :, None, 0] + offsets[..., 0]).min(-1).values - env.origin[:, None, 0]
+    nearest = torch.where(env.obstacle_active, front, torch.full_like(front, 1e9)).min(1).values
+    assert env.obstacle_active.any(1).all() and (nearest > 0.5).all()
+    env.collisions.zero_()
+    env.sim.joint_q[:, 0] = env.origin[:, 0] + nearest + torch.tensor([-0.4, -0.2, 2.0])  # short / within 0.3 / past
+    assert env._met_obstacle().tolist() == [False, True, True]
+    env.collisions[0] = 1.0  # a collision always counts
+    assert env._met_obstacle().tolist() == [True, True, True]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Scripts end to end (two tiny seeds of one policy)
+def run(script, *args, timeout=600):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", script), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def _one_line_error(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, r.stderr[-2000:]
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def seeds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("logs")
+    for seed in (1, 2):
+        r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
+                "--policy", "proprio_mlp", "--seed", str(seed), "--run_name", f"s{seed}", "--log_root", str(root),
+                *FAST)
+        assert r.returncode == 0, r.stderr[-3000:]
+    runs = sorted(glob.glob(str(root / "thin_obstacle" / "*")))
+    assert len(runs) == 2
+    return root, runs
+
+
+def _check_run(run, episodes, num_envs):
+    per = run["per_episode"]
+    assert len(per["length"]) == episodes == run["episodes"]
+    pairs = list(zip(per["env"], per["index"], strict=True))
+    assert len(set(pairs)) == episodes  # no episode counted twice
+    quota = episode_quotas(episodes, num_envs).tolist()
+    assert [sum(1 for e, _ in pairs if e == i) for i in range(num_envs)] == quota
+    for i in range(num_envs):  # consecutive episodes from the env's start
+        assert sorted(k for e, k in pairs if e == i) == list(range(quota[i]))
+    for length, fall, stuck, nan, time_out in zip(per["length"], per["fall"], per["stuck"], per["nan"],
+                                                   per["time_out"], strict=True):
+        # Each episode ran to its end: one termination cause, or the time-out at exactly the episode length.
+        assert 1 <= length <= 40 and fall + stuck + nan + time_out == 1
+        assert (length == 40) if time_out else True
+    s = run["summary"]
+    assert s["return"]["mean"] == pytest.approx(np.mean(per["return"]))
+    assert s["fall"]["mean"] == pytest.approx(np.mean(per["fall"]))
+    met = np.array(per["met_obstacle"]) > 0.5
+    assert s["collisions"]["n"] == int(met.sum())
+    if met.any():
+        assert s["collisions"]["mean"] == pytest.approx(np.array(per["collisions"])[met].mean())
+    speed = np.array(per["distance"]) / (np.array(per["length"]) * run["control_dt"])
+    assert s["speed"]["mean"] == pytest.approx(speed.mean())
+
+
+def test_evaluate_two_seeds_exact_episodes_and_aggregate(seeds, tmp_path):
+    _, runs = seeds
+    r = run("evaluate.py", "--checkpoint", *runs, "--episodes", "6", "--num_envs", "4", "--device", "cpu",
+            "--out", str(tmp_path), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads((tmp_path / "eval.json").read_text())
+    md = (tmp_path / "eval.md").read_text()
+    assert len(report["runs"]) == 2
+    for rr in report["runs"]:
+        assert rr["task"] == "thin_obstacle" and rr["policy"] == "proprio_mlp"  # the training task by default
+        _check_run(rr, 6, 4)
+        assert f"{rr['summary']['return']['mean']:.2f} ± {rr['summary']['return']['std']:.2f}" in md
+    (agg,) = report["aggregate"]
+    assert agg["num_runs"] == 2
+    means = [rr["summary"]["distance"]["mean"] for rr in report["runs"]]
+    assert agg["summary"]["distance"]["mean"] == pytest.approx(np.mean(means))
+    assert agg["summary"]["distance"]["std"] == pytest.approx(np.std(means))
+    assert "Over runs" in md and f"{agg['summary']['distance']['mean']:.2f} ±" in md
+    assert "| thin_obstacle | proprio_mlp |" in r.stdout  # the printed table
+
+
+def test_evaluate_zero_shot_on_rugged_and_refused_when_spaces_differ(seeds, tmp_path):
+    _, runs = seeds
+    (tmp_path / "eval.json").write_text("{}")  # an earlier result must be kept
+    r = run("evaluate.py", "--checkpoint", runs[0], "--task", "rugged", "--episodes", "2", "--num_envs", "2",
+            "--device", "cpu", "--out", str(tmp_path), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (tmp_path / "eval.json").read_text() == "{}"
+    (rr,) = json.loads((tmp_path / "eval_1.json").read_text())["runs"]
+    assert rr["task"] == "rugged" and rr["train_task"] == "thin_obstacle"
+    _check_run(rr, 2, 2)
+    assert rr["summary"]["met_obstacle"]["mean"] == 0.0 and rr["summary"]["collisions"]["mean"] is None
+    # Other depth stack: refused while checking every task up front, before evaluating the first one.
+    r = run("evaluate.py", "--checkpoint", runs[0], "--task", "thin_obstacle", "rugged", "--episodes", "2",
+            "--num_envs", "1", "--device", "cpu", "--out", str(tmp_path), "--set", "env.camera.stack=2")
+    _one_line_error(r, "trained with observations", "rugged")
+    assert sorted(os.listdir(tmp_path)) == ["eval.json", "eval_1.json", "eval_1.md"]
+
+
+def test_plot_writes_curves_for_one_and_for_two_runs(seeds, tmp_path):
+    from PIL import Image
+
+    root, runs = seeds
+    r = run("plot.py", runs[0], "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "proprio_mlp on thin_obstacle: 1 run(s)" in r.stdout
+    r = run("plot.py", str(root), "--out", str(tmp_path))  # a folder holding both runs; the first PNGs are kept
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "proprio_mlp on thin_obstacle: 2 run(s)" in r.stdout
+    for suffix in ("", "_1"):
+        for axis in ("env_steps", "wall_clock"):
+            im = np.asarray(Image.open(tmp_path / f"curves_{axis}{suffix}.png").convert("L"))
+            assert im.shape[1] > 500 and np.unique(im).size > 10, (axis, suffix)  # not blank
+    _one_line_error(run("plot.py", str(tmp_path)), "no tensorboard run")

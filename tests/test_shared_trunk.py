@@ -1,0 +1,161 @@
+"""The paper's shared trunk: one backbone, a policy head and a value head, trained through rsl-rl's PPO."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from rsl_rl.storage import RolloutStorage
+from rsl_rl.utils import resolve_class
+from tensordict import TensorDict
+
+from loco_warp.models import SharedTrunkPPO, SharedValueHead, TokenModel, model_cfgs
+
+SMALL = {"d_model": 32, "num_tokens": 32, "proprio_hidden": (32,), "head_hidden": (32,)}
+GROUPS = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
+
+
+def _obs(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({"proprio": torch.randn(n, 93, generator=g),
+                       "depth": torch.rand(n, 4, 64, 64, generator=g)}, batch_size=[n])
+
+
+def _ppo(policy="mamba", n=6, t=10, shared=True, **kw):
+    actor_cfg, critic_cfg, alg = model_cfgs(policy, shared_trunk=shared, **SMALL)
+    a_cls, a_cfg = resolve_class(actor_cfg)
+    c_cls, c_cfg = resolve_class(critic_cfg)
+    actor = a_cls(_obs(n), GROUPS, "actor", 12, **a_cfg)
+    critic = c_cls(_obs(n), GROUPS, "critic", 1, **c_cfg)
+    storage = RolloutStorage("rl", n, t, _obs(n), [12])
+    alg_cls = resolve_class({"class_name": alg})[0]
+    return alg_cls(actor, critic, storage, num_mini_batches=2, num_learning_epochs=1, **kw)
+
+
+def _rollout(ppo, n, t, seed=1):
+    """t steps through PPO's own act/process_env_step, with random episode ends inside the rollout."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.inference_mode():
+        for step in range(t):
+            obs = _obs(n, 100 + step)
+            ppo.act(obs)
+            dones = torch.rand(n, generator=g) < 0.25
+            ppo.process_env_step(obs, torch.zeros(n), dones, {})
+    ppo.storage.returns = torch.zeros_like(ppo.storage.values)
+    ppo.storage.advantages = torch.zeros_like(ppo.storage.values)
+
+
+def test_shared_model_is_one_trunk_with_two_heads():
+    ppo = _ppo()
+    assert isinstance(ppo.critic, SharedValueHead) and isinstance(ppo.actor, TokenModel)
+    critic_keys = set(ppo.critic.state_dict())
+    assert critic_keys and all(k.startswith("head.") for k in critic_keys)  # no trunk copy in the critic
+    params = [p for group in ppo.optimizer.param_groups for p in group["params"]]
+    assert len(params) == len({id(p) for p in params})  # no parameter twice in the optimizer
+    expected = {id(p) for p in ppo.actor.parameters()} | {id(p) for p in ppo.critic.parameters()}
+    assert {id(p) for p in params} == expected
+    separate = _ppo(shared=False)
+    n_shared = sum(p.numel() for p in params)
+    n_separate = sum(p.numel() for g in separate.optimizer.param_groups for p in g["params"])
+    assert n_shared < 0.6 * n_separate
+
+
+@pytest.mark.parametrize("policy", ["mamba", "transformer", "proprio_mlp"])
+def test_update_equals_step_by_step_rollout(policy):
+    """Log-probs and values recomputed on the stored mini-batches equal the rollout's (resets included)."""
+    torch.manual_seed(0)
+    n, t = 6, 10
+    ppo = _ppo(policy, n, t)
+    _rollout(ppo, n, t)
+    st = ppo.storage
+    gen = st.recurrent_mini_batch_generator(2, 1) if ppo.actor.is_recurrent else st.mini_batch_generator(2, 1)
+    checked = 0
+    for batch in gen:
+        ppo.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0], stochastic_output=True)
+        lp = ppo.actor.get_output_log_prob(batch.actions)
+        v = ppo.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+        assert (lp - batch.old_actions_log_prob.squeeze(-1)).abs().max() < 1e-5
+        assert (v - batch.values).abs().max() < 1e-5
+        checked += lp.numel()
+    assert checked == n * t
+
+
+def test_bootstrap_value_does_not_advance_the_carried_state():
+    ppo = _ppo("mamba")
+    _rollout(ppo, 6, 10)
+    before = tuple(h.clone() for h in ppo.actor.get_hidden_state())
+    with torch.inference_mode():
+        v1 = ppo.critic(_obs(6, 7))
+        v2 = ppo.critic(_obs(6, 7))
+    assert torch.equal(v1, v2)
+    assert all(torch.equal(a, b) for a, b in zip(before, ppo.actor.get_hidden_state(), strict=True))
+
+
+def test_both_losses_reach_the_trunk():
+    ppo = _ppo("mamba", n=4, t=4)
+    _rollout(ppo, 4, 4)
+    batch = next(ppo.storage.recurrent_mini_batch_generator(1, 1))
+    trunk = [p for name, p in ppo.actor.named_parameters() if not name.startswith("head.")]
+    for which in ("policy", "value"):
+        ppo.optimizer.zero_grad()
+        ppo.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0], stochastic_output=True)
+        lp = ppo.actor.get_output_log_prob(batch.actions)
+        v = ppo.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+        (lp.sum() if which == "policy" else v.square().sum()).backward()
+        reached = sum(int(p.grad is not None and p.grad.abs().sum() > 0) for p in trunk)
+        assert reached > 0.8 * len(trunk), f"{which} loss reached only {reached}/{len(trunk)} trunk tensors"
+        if which == "value":
+            assert all(p.grad is None or p.grad.abs().sum() == 0 for p in ppo.actor.head.parameters())
+
+
+def test_critic_refuses_a_batch_the_actor_did_not_see():
+    ppo = _ppo("mamba", n=4, t=4)
+    _rollout(ppo, 4, 4)
+    batch = next(ppo.storage.recurrent_mini_batch_generator(1, 1))
+    with pytest.raises(RuntimeError, match="has not just processed"):
+        ppo.critic(batch.observations, masks=batch.masks, hidden_state=None)
+
+
+def test_shared_ppo_update_runs_and_moves_both_heads():
+    ppo = _ppo("mamba", n=4, t=6, learning_rate=1e-3)
+    _rollout(ppo, 4, 6)
+    ppo.storage.returns = torch.randn_like(ppo.storage.values)
+    ppo.storage.advantages = torch.randn_like(ppo.storage.values)
+    before = {k: v.clone() for k, v in {**ppo.actor.state_dict(), **{f"c.{k}": v for k, v in
+                                                                         ppo.critic.state_dict().items()}}.items()}
+    ppo.update()
+    after = {**ppo.actor.state_dict(), **{f"c.{k}": v for k, v in ppo.critic.state_dict().items()}}
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert any(k.startswith("c.head") for k in moved) and any(k.startswith("head.") for k in moved)
+    assert any(k.startswith("backbone.") for k in moved)
+
+
+def test_shared_actor_exports_like_a_separate_one(tmp_path):
+    import onnxruntime as ort
+
+    from loco_warp.models.export import export_onnx
+
+    ppo = _ppo("mamba", n=1, t=2)
+    _rollout(ppo, 1, 2)  # leaves a feature cache and a carried state behind
+    actor = ppo.actor.eval()
+    export_onnx(actor, str(tmp_path / "p.onnx"))
+    sess = ort.InferenceSession(str(tmp_path / "p.onnx"))
+    actor.reset()
+    state = tuple(s.numpy() for s in actor.backbone.zero_state(1, "cpu"))
+    with torch.no_grad():
+        for step in range(5):
+            obs = _obs(1, step)
+            eager = actor(obs)
+            out = sess.run(None, {"proprio": obs["proprio"].numpy(), "depth": obs["depth"].numpy(),
+                                  "ssm_in": state[0], "conv_in": state[1]})
+            state = (out[1], out[2])
+            assert abs(out[0] - eager.numpy()).max() < 1e-4
+
+
+def test_value_head_needs_a_matching_trunk():
+    actor_cfg, critic_cfg, _ = model_cfgs("mamba", **SMALL)
+    a_cls, a_cfg = resolve_class(actor_cfg)
+    actor = a_cls(_obs(2), GROUPS, "actor", 12, **a_cfg)
+    c_cls, c_cfg = resolve_class({**critic_cfg, "d_model": 16})
+    critic = c_cls(_obs(2), GROUPS, "critic", 1, **c_cfg)
+    with pytest.raises(ValueError, match="expects 32-D features"):
+        SharedTrunkPPO(actor, critic, RolloutStorage("rl", 2, 2, _obs(2), [12]))

@@ -1,0 +1,175 @@
+"""Bad config input: every --set path, type and value is checked by loco_warp.validation before the env is
+built, with a one-line UserError naming the field and the value (exit code 2 from the scripts)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import time
+from argparse import Namespace
+
+import pytest
+
+from loco_warp.cli import UserError
+from loco_warp.config import EnvCfg
+from loco_warp.registry import list_tasks
+from loco_warp.runner import build_configs
+from loco_warp.train_cfg import TrainCfg
+from loco_warp.validation import CONSTRAINTS, _hints, validate_configs
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def configs(*assignments, task="thin_obstacle", **flags):
+    """build_configs with an argparse-like namespace (the attributes the scripts set)."""
+    return build_configs(Namespace(task=task, set=list(assignments), **flags))
+
+
+def fails(*assignments, **flags) -> str:
+    with pytest.raises(UserError) as e:
+        configs(*assignments, **flags)
+    msg = str(e.value)
+    assert "\n" not in msg, msg
+    return msg
+
+
+@pytest.mark.parametrize("task", list_tasks())
+def test_default_configs_of_every_task_validate(task):
+    for play in (False, True):
+        build_configs(Namespace(task=task, set=[]), play=play)
+
+
+def test_valid_edge_values_pass():
+    configs("train.ppo.gamma=1.0", "train.ppo.lam=1", "env.obstacles.num_obstacles=0", "env.obstacles.density=(0, 1)",
+            "env.sim.dt=1", "env.camera.salt_min=0", "env.camera.salt_max=0", "env.domain_rand.latency=(0.0, 0.0)",
+            "env.faults.state_fraction=1.0", "env.faults.overflow_envs=(0, 63)", "train.policy_kwargs.d_model=64")
+
+
+@pytest.mark.parametrize("assignment,needles", [
+    ("env.no_such_field=3", ["env.no_such_field"]),                     # caught by cli.apply_override
+    ("env.rewards.bogus=3", ["env.rewards.bogus", "RewardTerm", "3"]),  # a new dict entry of the wrong kind
+    ("train.policy_kwargs.bogus=3", ["train.policy_kwargs.bogus", "d_model"]),
+])
+def test_unknown_fields(assignment, needles):
+    msg = fails(assignment)
+    assert all(n in msg for n in needles), msg
+
+
+@pytest.mark.parametrize("assignment,needles", [
+    ("env.camera.width=2.5", ["env.camera.width", "int", "2.5"]),
+    ("env.num_envs=2.5", ["env.num_envs", "int", "2.5"]),
+    ("env.task=3", ["env.task", "str", "3"]),
+    ("env.sim=3", ["env.sim", "SimCfg", "3"]),
+    ("env.obstacles.x_range=1.5", ["env.obstacles.x_range", "tuple[float, float]", "1.5"]),
+    ("env.obstacles.x_range=(1, 2, 3)", ["env.obstacles.x_range", "(1, 2, 3)"]),
+    ("env.domain_rand.kp=('a', 2.0)", ["env.domain_rand.kp", "'a'"]),
+    ("env.terrain.generator=rugged", ["env.terrain.generator", "Callable", "'rugged'"]),
+    ("env.camera.enabled=1", ["env.camera.enabled", "True or False"]),  # caught by cli.apply_override
+    ("train.ppo.learning_rate=1e999", ["train.ppo.learning_rate", "finite", "inf"]),
+])
+def test_wrong_types(assignment, needles):
+    msg = fails(assignment)
+    assert all(n in msg for n in needles), msg
+
+
+@pytest.mark.parametrize("assignment,needles", [
+    ("env.num_envs=0", ["env.num_envs", ">= 1", "0"]),
+    ("env.sim.dt=-0.005", ["env.sim.dt", "> 0", "-0.005"]),
+    ("env.sim.dt=0", ["env.sim.dt", "> 0"]),
+    ("env.sim.substeps=0", ["env.sim.substeps", ">= 1"]),
+    ("env.episode_length=0", ["env.episode_length", ">= 1"]),
+    ("env.camera.width=0", ["env.camera.width", ">= 1", "0"]),
+    ("env.camera.height=0", ["env.camera.height", ">= 1"]),
+    ("env.obstacles.num_obstacles=-1", ["env.obstacles.num_obstacles", ">= 0", "-1"]),
+    ("env.obstacles.density=(0.5, 1.5)", ["env.obstacles.density", "in [0, 1]", "1.5"]),
+    ("env.obstacles.density=(0.9, 0.1)", ["env.obstacles.density", "lo <= hi", "(0.9, 0.1)"]),
+    ("env.obstacles.thickness=(-0.03, 0.08)", ["env.obstacles.thickness", "> 0"]),
+    ("env.domain_rand.kp=(90.0, 40.0)", ["env.domain_rand.kp", "lo <= hi"]),
+    ("env.domain_rand.mass_scale=(0.0, 1.2)", ["env.domain_rand.mass_scale", "> 0"]),
+    ("env.domain_rand.latency=(-0.01, 0.04)", ["env.domain_rand.latency", ">= 0"]),
+    ("env.camera.salt_min=40", ["env.camera.salt_min", "salt_max", "40"]),
+    ("env.camera.salt_min=-1", ["env.camera.salt_min", ">= 0", "-1"]),
+    ("env.terrain.seed=-1", ["env.terrain.seed", ">= 0"]),
+    ("train.ppo.learning_rate=0", ["train.ppo.learning_rate", "> 0"]),
+    ("train.ppo.learning_rate=-1e-4", ["train.ppo.learning_rate", "> 0", "-0.0001"]),
+    ("train.ppo.mini_batch_size=0", ["train.ppo.mini_batch_size", ">= 1"]),
+    ("train.ppo.gamma=1.5", ["train.ppo.gamma", "in (0, 1]", "1.5"]),
+    ("train.ppo.gamma=0", ["train.ppo.gamma", "in (0, 1]"]),
+    ("train.ppo.lam=-0.1", ["train.ppo.lam", "in (0, 1]"]),
+    ("train.ppo.clip_param=0", ["train.ppo.clip_param", "> 0"]),
+    ("train.ppo.num_learning_epochs=0", ["train.ppo.num_learning_epochs", ">= 1"]),
+    ("train.num_steps_per_env=0", ["train.num_steps_per_env", ">= 1"]),
+    ("train.ppo.schedule='linear'", ["train.ppo.schedule", "fixed", "adaptive", "'linear'"]),
+    ("train.policy='mamba2'", ["train.policy", "mamba", "'mamba2'"]),
+    ("env.faults.state_fraction=1.5", ["env.faults.state_fraction", "in [0, 1]"]),
+    ("env.faults.kind='zero'", ["env.faults.kind", "nan", "'zero'"]),
+    ("env.faults.overflow_envs=(64,)", ["env.faults.overflow_envs", "num_envs (64)", "64"]),
+])
+def test_out_of_range_values(assignment, needles):
+    msg = fails(assignment)
+    assert all(n in msg for n in needles), msg
+
+
+def test_checks_run_after_every_flag_and_override():
+    configs("env.faults.overflow_envs=(3,)", num_envs=4)
+    msg = fails("env.faults.overflow_envs=(3,)", num_envs=2)  # --num_envs 2 makes env 3 unknown
+    assert "num_envs (2)" in msg
+    configs("env.camera.salt_min=40", "env.camera.salt_max=50")  # order of --set does not matter
+    # Choices that import the model code are checked last, after every cheap check.
+    assert "env.camera.width" in fails("train.policy='nope'", "env.camera.width=0")
+
+
+def test_constraint_table_names_existing_fields():
+    for cls, table in CONSTRAINTS.items():
+        names = {f.name for f in dataclasses.fields(cls)}
+        assert set(table) <= names, (cls.__name__, set(table) - names)
+
+
+def _config_objects(obj, path):
+    yield obj, path
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            yield from _config_objects(v, f"{path}.{f.name}")
+
+
+def test_every_typed_field_is_checked():
+    """The walk reaches every field of every nested config (also those added later): a value of no config type
+    in any typed field is rejected, naming that field."""
+    checked = 0
+    for root in ("env", "train"):
+        env_cfg, train_cfg = EnvCfg(), TrainCfg()
+        for obj, path in list(_config_objects(env_cfg if root == "env" else train_cfg, root)):
+            hints = _hints(type(obj))
+            for f in dataclasses.fields(obj):
+                if str(hints.get(f.name, "Any")).endswith("Any"):
+                    continue
+                old = getattr(obj, f.name)
+                setattr(obj, f.name, object())
+                with pytest.raises(UserError, match=f"^{path}.{f.name} "):
+                    validate_configs(env_cfg, train_cfg)
+                setattr(obj, f.name, old)
+                checked += 1
+    assert checked > 80
+
+
+def run_train(*args, tmp_path):
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "train.py"), "--log_root", str(tmp_path),
+                        "--device", "cpu", *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    return r, time.perf_counter() - t0
+
+
+@pytest.mark.parametrize("assignment,needle", [
+    ("env.sim.dt=-0.01", "env.sim.dt must be > 0, got -0.01"),
+    ("env.obstacles.density=(0.9,0.1)", "env.obstacles.density is a (lo, hi) range"),
+])
+def test_train_script_fails_fast_with_one_line(assignment, needle, tmp_path):
+    r, seconds = run_train("--set", assignment, tmp_path=tmp_path)
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.stderr[-2000:]
+    assert not os.listdir(tmp_path)  # failed before the run folder (made just before the env) existed
+    assert seconds < 30, seconds  # imports only (~5-12 s on a loaded 2-core CPU); building the env takes longer
