@@ -47,8 +47,11 @@ def _slow_save_pause(iteration: int | None) -> float:
     spec = os.environ.get(SLOW_SAVE_ENV)
     if not spec or iteration is None:
         return 0.0
-    it, seconds = spec.split(":")
-    return float(seconds) if int(it) == iteration else 0.0
+    try:
+        it, seconds = spec.split(":")
+        return float(seconds) if int(it) == iteration else 0.0
+    except ValueError:
+        return 0.0
 
 
 def atomic_save(obj, path: str, iteration: int | None = None) -> None:

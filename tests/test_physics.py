@@ -87,7 +87,7 @@ def test_no_obstacle_center_inside_clear_radius(wall_env):
         on_circle = (dist - r).abs() < 1e-4
         assert bool((rel[..., 0][on_circle] >= 0.0).all()), "offenders move along +x"
         moved += int(on_circle.sum())
-    # [-1, 2] x [-1, 1] puts ~26% of 128 sampled centers inside the circle: they must have been moved out.
+    # [-1, 2] x [-1, 1] puts about half of the 128 sampled centers inside the circle: they must have moved out.
     assert moved >= 10
 
 
@@ -125,8 +125,7 @@ def test_thin_wall_stays_solid(wall_env):
     assert bool((force.amax(0) > 100.0).all()) and bool((depth.amax(0) > 0.0).all()), "both robots hit the wall"
     assert bool((torch.isfinite(sim.joint_q)).all())
     assert depth.max() < WALL_THICK, f"a shape got through the wall: {depth.amax(0).tolist()} m past the near face"
-    steady = depth[len(depth) // 2 :, 1]
-    assert steady.max() < 0.01, f"penetration under steady pushing at 2 m/s: {steady.max():.4f} m"
+    assert depth[:, 1].max() < 0.01, f"penetration under steady pushing at 2 m/s: {depth[:, 1].max():.4f} m"
 
 
 @pytest.fixture(scope="module")
