@@ -86,7 +86,7 @@ def make_runner(env, train_cfg, log_dir: str | None, run_name: str = "", keep_ch
         torch.cuda.set_per_process_memory_fraction(frac, torch.device(env.device))
 
     rsl_cfg = to_rsl_rl(train_cfg, env.num_envs, run_name)
-    pass  # MUTATION
+    torch.manual_seed(int(getattr(env.cfg, "seed", 0)))
     runner = loco_runner_class()(env, rsl_cfg, log_dir=log_dir, device=env.device, keep_checkpoints=keep_checkpoints)
     return runner, rsl_cfg
 

@@ -171,7 +171,7 @@ def main() -> None:
         _profile("rollout step", rollout)
         _profile("training mini-batch", train_step)
     if actor.is_recurrent:
-        report.update(_scan_bench(actor, b, t, dev))
+        report.update(_scan_bench(actor, n, b, t, dev))
         per_env_step = sum(h.numel() for h in actor.backbone.zero_state(1, "cpu")) * 4  # bytes, [L, 1, D] each
         copies = 1 if shared else 2
         report["stored_hidden_gib_actor_critic"] = copies * per_env_step * n * t / 2**30
@@ -197,7 +197,7 @@ def _profile(name, fn):
     print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=15, max_name_column_width=60))
 
 
-def _scan_bench(model, b, t, dev):
+def _scan_bench(model, n, b, t, dev):
     """Time of the selective scan alone (one layer, the model's ``scan_impl``) at the rollout and training shapes."""
     from loco_warp.models.scan import selective_scan
 
@@ -206,7 +206,7 @@ def _scan_bench(model, b, t, dev):
     impl = layer.scan_impl
     name = impl if impl != "auto" else "warp" if dev.startswith("cuda") else "chunked"  # what "auto" picks
     out = {}
-    for label, bt, length in (("rollout", 4096, model.seq_len), ("train", b, t * model.seq_len)):
+    for label, bt, length in (("rollout", n, model.seq_len), ("train", b, t * model.seq_len)):
         xs = [torch.randn(bt, length, e, device=dev), torch.randn(bt, length, e, device=dev),
               layer.dt_bias.detach(), -torch.exp(layer.A_log.detach()),
               torch.randn(bt, length, n_state, device=dev), torch.randn(bt, length, n_state, device=dev),
