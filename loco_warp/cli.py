@@ -103,7 +103,7 @@ def apply_override(root: dict[str, Any], assignment: str) -> None:
         raise UserError(f"override path '{path}' must start with one of: {', '.join(root)}")
     obj = root[parts[0]]
     for name in parts[1:-1]:
-        obj = obj[name] if isinstance(obj, dict) else getattr(obj, name, None)
+        obj = obj.get(name) if isinstance(obj, dict) else getattr(obj, name, None)
         if obj is None:
             raise UserError(f"unknown config field '{path}'")
     leaf = parts[-1]

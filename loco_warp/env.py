@@ -462,7 +462,9 @@ class LocoEnv(VecEnv):
         pix = torch.randint(0, hw, (n, cc.salt_max), device=dev, generator=self.gen)
         hit = (torch.arange(cc.salt_max, device=dev)[None] < k).float()
         flat = frame.view(n, hw)
-        flat.scatter_(1, pix, torch.maximum(flat.gather(1, pix), hit))
+        # amax, not a plain scatter: pixel indices may repeat, and a plain scatter_ picks the winner of duplicate
+        # writes in no fixed order on CUDA.
+        flat.scatter_reduce_(1, pix, hit, reduce="amax")
         dh = torch.cat([frame[:, None], self.depth_hist[:, :-1]], dim=1)
         self.depth_hist = torch.where(reset[:, None, None, None], frame[:, None].expand_as(dh), dh)
 

@@ -234,3 +234,20 @@ def test_uint8_depth_is_scaled_like_float_depth():
     as_float = TensorDict({"proprio": obs["proprio"], "depth": q.float() / 255.0}, batch_size=[2])
     as_uint8 = TensorDict({"proprio": obs["proprio"], "depth": q}, batch_size=[2])
     assert torch.allclose(m(as_float), m(as_uint8), atol=1e-6)
+
+
+def test_saturated_tanh_gaussian_keeps_actions_invertible_and_ratios_finite():
+    """A head output deep in tanh's saturation must not produce actions of exactly +-1 (atanh = clamp value), which
+    made PPO's ratio overflow and a training run's parameters NaN."""
+    torch.manual_seed(0)
+    d = TanhGaussianDistribution(12, init_std=0.6)
+    d.update(torch.full((4096, 12), 50.0))
+    a = d.sample()
+    assert a.abs().max() < 1.0
+    old = d.log_prob(a)
+    d.update(torch.full((4096, 12), 40.0))  # an update that moves the head output, still saturated
+    new = d.log_prob(a)
+    assert torch.isfinite(old).all() and torch.isfinite(new).all()
+    # Unbounded, both means map every sample to a = 1.0 and the log-ratio is ~1e4 (exp overflows).
+    assert (new - old).abs().max() < 1.0
+    assert torch.allclose(d.deterministic_output(torch.tensor([50.0])), torch.tanh(torch.tensor(3.0)))
