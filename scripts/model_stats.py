@@ -3,11 +3,12 @@
     python scripts/model_stats.py --policy mamba [--tokens 64] [--num_envs 4096] [--ppo_update] [--separate]
 
 The model is the default shared trunk (policy and value heads on one backbone); ``--separate`` measures a
-separate critic backbone instead. Reports, on the current device: parameters of actor and critic; FLOPs of one control step per env
-(matmuls/convs counted by torch's FlopCounterMode plus the scan, counted analytically); latency and peak memory
-of an actor+critic rollout step for --num_envs envs with carried state; latency and peak memory of a training
-mini-batch (fwd+bwd of actor and critic over --train_trajectories padded 24-step trajectories); the size of the
-stored hidden states; and with --ppo_update, the wall time of a full rsl-rl PPO update over num_envs x 24 steps.
+separate critic backbone instead. Reports, on the current device: parameters of actor and critic; FLOPs of one
+control step per env (matmuls/convs counted by torch's FlopCounterMode plus the scan, counted analytically);
+latency and peak memory of an actor+critic rollout step for --num_envs envs with carried state; latency and
+peak memory of a training mini-batch (fwd+bwd of actor and critic over --train_trajectories padded 24-step
+trajectories); the size of the stored hidden states; and with --ppo_update, the wall time of a full rsl-rl PPO
+update over num_envs x 24 steps. CPU defaults are small (64 envs, 16 trajectories).
 """
 
 from __future__ import annotations

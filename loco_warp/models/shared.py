@@ -19,7 +19,6 @@ itself from the actor's carried state, without advancing it.
 
 from __future__ import annotations
 
-import torch
 import torch.nn as nn
 from rsl_rl.algorithms import PPO
 from tensordict import TensorDict
