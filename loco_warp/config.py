@@ -247,6 +247,9 @@ class EnvCfg:
     rewards: dict[str, RewardTerm] = field(default_factory=dict)
     """The task's reward terms, added to the preset's (a term of the same name replaces the preset's). Each term
     is logged per episode as ``Episode/rew_<name>``."""
+    reward_weights: dict[str, float] = field(default_factory=dict)
+    """Weights replacing those of the resolved terms by name, e.g. ``--set "env.reward_weights={'energy': -1e-3}"``
+    (an unknown name is an error)."""
     terminations: TerminationCfg = field(default_factory=TerminationCfg)
     """Fall / collision / time-out rules."""
     steps_per_iteration: int = 24

@@ -65,7 +65,7 @@ class LocoEnv(VecEnv):
             raise ValueError(f"num_envs must be a positive integer, got {cfg.num_envs!r}")
         self.cfg = cfg
         self.robot = robot
-        self.reward_terms = mdp.reward_terms(cfg.reward_preset, cfg.rewards)
+        self.reward_terms = mdp.reward_terms(cfg.reward_preset, cfg.rewards, cfg.reward_weights)
         """Resolved reward terms: the preset's plus the task's."""
         self.device = resolve_device(cfg.device)
         self.num_envs = n = cfg.num_envs

@@ -6,10 +6,13 @@ instantaneous torques, in N^2*m^2), a standing A1 earns about -0.28 per control 
 presets (``EnvCfg.reward_preset``):
 
 =================== ==========================================================================================
-``learnable``       (default) the paper's three terms with the energy integrated over the control step,
-                    ``sum_substeps ||tau||^2 dt`` [N^2*m^2*s] (the paper's weight then costs ~-0.0075 per step at
-                    rest, not -0.38), the forward velocity capped at 1 m/s (so lunging and falling is not worth
-                    it), and -20 for an episode that ends in a fall or stuck against an obstacle.
+``learnable``       (default) the paper's three terms with the energy as ``||tau||^2`` times the 5 ms physics step,
+                    averaged over the control step's substeps [N^2*m^2*s] (as the reference code multiplies by its
+                    time step; the paper's weight then costs ~-0.002 per step at rest, not -0.35), the forward
+                    velocity capped at 1 m/s, and -20 for an episode that ends in a fall or stuck against an
+                    obstacle. Measured on the CPU (proprio_mlp, 64 envs, 150k steps, README): with the energy
+                    integrated over the whole 20 ms step instead (4x the cost), exploration noise alone costs
+                    more than the alive bonus and the distance walked rose half as fast.
 ``paper_literal``   exactly the formula as printed: ``v_x - 0.005 ||tau||^2 + 0.1``.
 ``locotransformer`` the public LocoTransformer code the paper builds on: ``v_t^2 - (min(v_x, v_t) - v_t)^2``
                     with v_t = 1 m/s, minus ``v_z^2``; energy ``-0.005 * 0.0025 s * ||tau||^2``; alive -0.05;
@@ -22,6 +25,7 @@ Torques are the applied (clamped) joint torques. Task configs may add or replace
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import torch
@@ -52,6 +56,12 @@ def energy(env) -> torch.Tensor:
 def energy_integral(env) -> torch.Tensor:
     """``||tau||^2`` integrated over the control step, ``sum_substeps ||tau||^2 * dt`` [N^2*m^2*s]."""
     return env.torque_sq_integral
+
+
+def energy_dt(env) -> torch.Tensor:
+    """Mean ``||tau||^2`` over the control step times the physics step, ``mean_substeps ||tau||^2 * dt``
+    [N^2*m^2*s]: the LocoTransformer code's ``||tau||^2 * time_step``, averaged over the substeps."""
+    return env.torque_sq_integral / env.cfg.sim.substeps
 
 
 def alive(env) -> torch.Tensor:
@@ -90,7 +100,7 @@ def learnable_rewards() -> dict:
     """Default: the paper's terms, energy integrated over the control step, capped speed, failure penalty."""
     return {
         "forward_velocity": _term(forward_velocity, 1.0, max_speed=1.0),
-        "energy": _term(energy_integral, -0.005),
+        "energy": _term(energy_dt, -0.005),
         "alive": _term(alive, 0.1),
         "failure": _term(failure, -20.0),
     }
@@ -125,12 +135,17 @@ REWARD_PRESETS: dict[str, Callable[[], dict]] = {
 """Reward presets by name (``EnvCfg.reward_preset``); ``none`` leaves only the task's ``EnvCfg.rewards``."""
 
 
-def reward_terms(preset: str, extra: dict) -> dict:
-    """Terms of ``preset`` with the task's ``extra`` terms added (same name: the task's term wins)."""
+def reward_terms(preset: str, extra: dict, weights: dict[str, float] | None = None) -> dict:
+    """Terms of ``preset`` with the task's ``extra`` terms added (same name: the task's term wins), then the
+    ``weights`` given by name replacing those terms' weights."""
     if preset not in REWARD_PRESETS:
         raise ValueError(f"unknown reward preset '{preset}'; available: {', '.join(REWARD_PRESETS)}")
     terms = {**REWARD_PRESETS[preset](), **extra}
     if not terms:
         raise ValueError("no reward terms: reward preset 'none' and an empty EnvCfg.rewards")
+    for name, w in (weights or {}).items():
+        if name not in terms:
+            raise ValueError(f"reward_weights: no term '{name}' (terms: {', '.join(terms)})")
+        terms[name] = dataclasses.replace(terms[name], weight=float(w))
     return terms
 

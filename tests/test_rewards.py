@@ -40,7 +40,8 @@ def test_learnable_default_terms():
     env = _state()
     v = torch.tensor([1.0, 0.5, 0.0, -0.2])  # capped at 1 m/s
     failed = torch.tensor([0.0, 0.0, 1.0, 1.0])  # stuck or fallen
-    expected = v - 0.005 * env.torque_sq_integral + 0.1 - 20.0 * failed
+    env.cfg = SimpleNamespace(sim=SimpleNamespace(substeps=4))
+    expected = v - 0.005 * env.torque_sq_integral / 4 + 0.1 - 20.0 * failed
     assert torch.allclose(_total("learnable", env), expected)
 
 
@@ -59,7 +60,8 @@ def test_falling_is_worse_than_standing_under_the_default():
     stand = SimpleNamespace(**{**vars(env), "base_lin_vel_world": torch.zeros(4, 3),
                                "term_fall": torch.zeros(4, dtype=torch.bool),
                                "term_stuck": torch.zeros(4, dtype=torch.bool),
-                               "torque_sq_integral": torch.full((4,), 1.5)})  # ~ ||tau||^2 of 75 over 20 ms
+                               "torque_sq_integral": torch.full((4,), 1.5),  # ~ ||tau||^2 of 75 over 20 ms
+                               "cfg": SimpleNamespace(sim=SimpleNamespace(substeps=4))})
     fall = SimpleNamespace(**{**vars(stand), "term_fall": torch.ones(4, dtype=torch.bool)})
     assert (_total("learnable", stand) > 0).all()
     assert (_total("learnable", fall) < -19).all()
@@ -75,6 +77,14 @@ def test_task_terms_add_to_and_replace_preset_terms():
         mdp.reward_terms("nope", {})
     with pytest.raises(ValueError, match="no reward terms"):
         mdp.reward_terms("none", {})
+
+
+def test_reward_weights_override_by_name():
+    terms = mdp.reward_terms("learnable", {}, {"energy": -1e-3, "failure": 0})
+    assert terms["energy"].weight == -1e-3 and terms["failure"].weight == 0.0
+    assert mdp.reward_terms("learnable", {})["energy"].weight != -1e-3  # presets are built fresh every time
+    with pytest.raises(ValueError, match="no term 'energyy'"):
+        mdp.reward_terms("learnable", {}, {"energyy": 1.0})
 
 
 def test_env_reward_path_sums_the_preset_terms(env, monkeypatch):
