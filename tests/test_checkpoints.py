@@ -173,7 +173,7 @@ def test_kill_at_any_moment_leaves_only_complete_checkpoints(tmp_path):
     time.sleep(0.15)  # somewhere in a later iteration: rollout, update or checkpoint write
     kill9(proc)
     ckpts = list_checkpoints(one_run(root))
-    assert 1 <= len(ckpts) <= 3
+    assert len(ckpts) in (1, 2, 3)
     for p in ckpts:
         assert read_checkpoint(p)["iter"] == int(os.path.basename(p)[6:-3])
 

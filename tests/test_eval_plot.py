@@ -247,7 +247,7 @@ def _check_run(run, episodes, num_envs):
     for length, fall, stuck, nan, time_out in zip(per["length"], per["fall"], per["stuck"], per["nan"],
                                                    per["time_out"], strict=True):
         # Each episode ran to its end: one termination cause, or the time-out at exactly the episode length.
-        assert 1 <= length <= 40 and fall + stuck + nan + time_out == 1
+        assert length >= 1 and length <= 40 and fall + stuck + nan + time_out == 1
         assert (length == 40) if time_out else True
     s = run["summary"]
     assert s["return"]["mean"] == pytest.approx(np.mean(per["return"]))
