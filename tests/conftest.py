@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 
 import pytest
@@ -33,3 +34,18 @@ def make_env(task: str = "thin_obstacle", num_envs: int = 4, play: bool = False,
 def env():
     """A 4-env thin_obstacle env (domain randomization on). Tests must not rely on its step count."""
     return make_env("thin_obstacle", 4)
+
+
+def run_script(script: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``scripts/<script>`` in a subprocess from the repository root; stdout/stderr captured as text."""
+    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", script), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=ROOT)
+
+
+def assert_one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None:
+    """The script failed with exit code 2 and exactly one ``error:`` line containing every needle."""
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, r.stderr[-2000:]
+    for n in needles:
+        assert n in lines[0], lines[0]

@@ -5,12 +5,12 @@ from __future__ import annotations
 import glob
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 import torch
+from conftest import assert_one_line_error as _one_line_error
+from conftest import run_script as run
 
 from loco_warp.evaluation import (
     EpisodeRecorder,
@@ -209,19 +209,6 @@ def test_met_obstacle_flags_episodes_that_reached_the_nearest_obstacle():
 
 # ---------------------------------------------------------------------------------------------------------------
 # Scripts end to end (two tiny seeds of one policy)
-def run(script, *args, timeout=600):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", script), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT)
-
-
-def _one_line_error(r, *needles):
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1, r.stderr[-2000:]
-    for n in needles:
-        assert n in lines[0], lines[0]
-
-
 @pytest.fixture(scope="module")
 def seeds(tmp_path_factory):
     root = tmp_path_factory.mktemp("logs")

@@ -5,19 +5,14 @@ from __future__ import annotations
 import glob
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 import torch
+from conftest import assert_one_line_error as _one_line_error
+from conftest import run_script as run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = ["--set", "env.episode_length=40"]
-
-
-def run(script, *args, timeout=600):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", script), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT)
 
 
 @pytest.fixture(scope="module")
@@ -56,14 +51,6 @@ def test_export_writes_onnx_and_torchscript(trained, tmp_path):
             "--out", str(tmp_path / "exp"))
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "exp" / "policy.onnx").exists() and (tmp_path / "exp" / "policy.pt").exists()
-
-
-def _one_line_error(r, *needles):
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    lines = [ln for ln in r.stderr.strip().splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1, r.stderr[-2000:]
-    for n in needles:
-        assert n in lines[0], lines[0]
 
 
 def test_unknown_task_lists_registered_tasks():
