@@ -53,6 +53,10 @@ class TrainCfg:
     shared_trunk: bool = True
     """One backbone whose h_t feeds a policy head and a value head (the paper's model, trained by
     ``SharedTrunkPPO``); False builds a separate critic with its own encoders and backbone."""
+    mixed_precision: bool = False
+    """bf16 autocast of the policy trunk in the rollout and the update (matmuls and convs in bf16; the scan,
+    layer norms, recurrent state, heads and distribution in fp32). Off by default until a learning curve
+    shows it matches fp32."""
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     """Overrides of the model's constructor arguments (sizes, token count...)."""
     num_steps_per_env: int = 24
@@ -81,7 +85,8 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
 
     p = cfg.ppo
     samples = num_envs * cfg.num_steps_per_env
-    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk, **cfg.policy_kwargs)
+    kwargs = {"mixed_precision": True, **cfg.policy_kwargs} if cfg.mixed_precision else dict(cfg.policy_kwargs)
+    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk, **kwargs)
     num_mini_batches = min(num_envs, max(p.min_mini_batches, math.ceil(samples / p.mini_batch_size)))
     return {
         "num_steps_per_env": cfg.num_steps_per_env,

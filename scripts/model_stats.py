@@ -38,8 +38,10 @@ def _obs(n, device, t=None):
                        "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
 
 
-def _build(policy, tokens, n, device, scan_impl="auto", shared=True):
+def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
+    if amp:
+        kw["mixed_precision"] = True
     actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=shared, num_tokens=tokens, **kw)
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
     obs = _obs(n, device)
@@ -106,6 +108,7 @@ def main() -> None:
     p.add_argument("--train_trajectories", type=positive_int, default=None,
                    help="trajectories per training mini-batch (default 512 = 12288 samples on GPU, 16 on CPU)")
     p.add_argument("--separate", action="store_true", help="separate critic backbone instead of the shared trunk")
+    p.add_argument("--amp", action="store_true", help="bf16 autocast of the trunk (train.mixed_precision)")
     p.add_argument("--steps", type=positive_int, default=24, help="steps per trajectory")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--repeats", type=positive_int, default=10)
@@ -126,10 +129,10 @@ def main() -> None:
     shared = not args.separate
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
-    actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared)
+    actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
-    report = {"policy": args.policy, "shared_trunk": shared, "tokens": args.tokens, "scan_impl": args.scan_impl,
-              "device": name, "num_envs": n}
+    report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
+              "scan_impl": args.scan_impl, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
     report["params_total"] = report["params_actor"] + report["params_critic"]
@@ -228,7 +231,7 @@ def _scan_bench(model, n, b, t, dev):
 def _ppo_update(actor, critic, n, t, dev, args):
     from rsl_rl.storage import RolloutStorage
 
-    cfg = TrainCfg(policy=args.policy, shared_trunk=not args.separate)
+    cfg = TrainCfg(policy=args.policy, shared_trunk=not args.separate, mixed_precision=args.amp)
     if args.mini_batch_size:
         cfg.ppo.mini_batch_size = args.mini_batch_size
     alg_cfg = dict(to_rsl_rl(cfg, n)["algorithm"])

@@ -159,3 +159,27 @@ def test_value_head_needs_a_matching_trunk():
     critic = c_cls(_obs(2), GROUPS, "critic", 1, **c_cfg)
     with pytest.raises(ValueError, match="expects 32-D features"):
         SharedTrunkPPO(actor, critic, RolloutStorage("rl", 2, 2, _obs(2), [12]))
+
+
+def test_mixed_precision_trunk_tracks_fp32_and_keeps_fp32_state():
+    """bf16 autocast (train.mixed_precision): same weights give features within bf16 error of fp32, the carried
+    state and the heads' outputs stay fp32, and the update still reproduces the rollout's values closely."""
+    torch.manual_seed(0)
+    n, t = 6, 10
+    ppo = _ppo("mamba", n, t)
+    ref = ppo.actor.clone_for_export()  # fp32 copy with the same weights
+    ppo.actor.mixed_precision = True
+    obs = _obs(n)
+    with torch.no_grad():
+        f_amp = ppo.actor.trunk(obs, advance=False)
+        f_ref = ref.trunk(obs, advance=False)
+    assert f_amp.dtype == torch.float32
+    assert (f_amp - f_ref).abs().max() < 0.1 * f_ref.abs().max()
+    assert (f_amp - f_ref).abs().max() > 0  # autocast really ran
+    _rollout(ppo, n, t)
+    assert all(h.dtype == torch.float32 for h in ppo.actor.hidden_state)
+    batch = next(iter(ppo.storage.recurrent_mini_batch_generator(1, 1)))
+    ppo.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0], stochastic_output=True)
+    v = ppo.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+    assert v.dtype == torch.float32
+    assert (v - batch.values).abs().max() < 0.05 * batch.values.abs().max() + 1e-3

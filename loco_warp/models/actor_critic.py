@@ -99,6 +99,7 @@ class TokenModel(nn.Module):
         num_heads: int = 4,
         scan_impl: str = "auto",
         checkpoint_layers: bool = True,
+        mixed_precision: bool = False,
         distribution_cfg: dict | None = None,
     ) -> None:
         super().__init__()
@@ -108,6 +109,9 @@ class TokenModel(nn.Module):
         self.backbone_type = backbone
         self.is_recurrent = backbone == "mamba"
         self.checkpoint_layers = checkpoint_layers
+        self.mixed_precision = mixed_precision
+        """Run the trunk under bf16 autocast (matmuls and convs in bf16; layer norms, the scan, the recurrent
+        state, the heads' inputs and the distribution in fp32)."""
         self.d_model = d = d_model
         self.obs_groups = [g for g in (self.proprio_key, self.depth_key) if g is not None]
 
@@ -201,6 +205,14 @@ class TokenModel(nn.Module):
         return self._pool(out), state
 
     def trunk(self, obs: TensorDict, masks=None, hidden_state=None, advance: bool = True) -> torch.Tensor:
+        """Pooled feature h_t (fp32), see :meth:`_trunk`; under bf16 autocast if ``mixed_precision``."""
+        if not self.mixed_precision:
+            return self._trunk(obs, masks, hidden_state, advance)
+        with torch.autocast(device_type=obs[self.obs_groups[0]].device.type, dtype=torch.bfloat16):
+            feat = self._trunk(obs, masks, hidden_state, advance)
+        return feat.float()
+
+    def _trunk(self, obs: TensorDict, masks=None, hidden_state=None, advance: bool = True) -> torch.Tensor:
         """Pooled feature h_t of every sample, before any head.
 
         Rollout (``masks is None``): ``[N, F]``; a recurrent model starts from its carried state and, if
@@ -312,4 +324,5 @@ class TokenModel(nn.Module):
         self._feature_cache = cache
         m.hidden_state = None
         m._share_features = False
+        m.mixed_precision = False  # exported graphs are fp32
         return m

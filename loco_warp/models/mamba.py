@@ -57,9 +57,10 @@ class MambaLayer(nn.Module):
         dt, B, C = torch.split(self.x_proj(xc), [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = self.dt_proj(dt)
         A = -torch.exp(self.A_log.float())
+        # The scan runs in fp32 whatever autocast made of its inputs (bf16 cannot hold the state's decay).
         y, new_ssm = selective_scan(
-            xc.contiguous(), dt.contiguous(), self.dt_bias, A, B.contiguous(), C.contiguous(), self.D, ssm,
-            impl=self.scan_impl,
+            *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
+            C.float().contiguous(), self.D, ssm.float(), impl=self.scan_impl,
         )
         out = self.out_proj(y * F.silu(z))
         return self.norm(out + h), new_ssm, new_conv
