@@ -2,9 +2,12 @@
 
     python scripts/benchmark.py --task thin_obstacle --num_envs 4096 [--policy mamba] [--steps 50]
 
-Measures (1) physics alone, (2) physics + depth rendering, (3) the full env step with a policy forward pass,
-(4) a full PPO iteration (rollout of num_steps_per_env steps + update). Prints a table and a JSON line.
-This is a benchmark, not a test: run it on the machine you want figures for.
+Measures, in one run on one device: (1) physics alone, (2) physics + depth rendering (the simulator's ceiling),
+(3) the rollout policy step alone (PPO's act: actor sample + value, num_envs envs, carried state), (4) the full
+env step with the deterministic policy, (5) the PPO update alone (all epochs and mini-batches over one rollout),
+(6) a full PPO iteration (rollout of num_steps_per_env steps + update), and the iteration's share of the
+physics + depth ceiling. Prints a table and a JSON line. A benchmark, not a test: run it on the machine you
+want figures for.
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ import warp as wp
 from loco_warp.cli import make_parser, positive_int, run_main
 from loco_warp.runner import build_configs, make_env, make_runner
 
-_KEYS = {"physics": "physics", "physics+depth": "physics_depth", "env step + policy": "env_step_policy",
-         "PPO iteration": "ppo_iteration"}
+_KEYS = {"physics": "physics", "physics+depth": "physics_depth", "rollout policy step": "rollout_policy_step",
+         "env step + policy": "env_step_policy", "PPO update": "ppo_update", "PPO iteration": "ppo_iteration"}
 
 
 def _sync(device: str) -> None:
@@ -72,6 +75,13 @@ def main() -> None:
             state["obs"], _, dones, _ = env.step(actions)
             policy.reset(dones)
 
+    def act():
+        with torch.inference_mode():
+            runner.alg.act(state["obs"])
+
+    runner.alg.train_mode()
+    rows["rollout policy step"] = _rate(act, args.steps, n, dev)
+    runner.alg.eval_mode()
     rows["env step + policy"] = _rate(env_step, args.steps, n, dev)
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
@@ -89,16 +99,28 @@ def main() -> None:
         runner.learn(args.iterations)
         _sync(dev)
         it_s = (time.perf_counter() - t0) / args.iterations
-        rows["PPO iteration"] = (n * train_cfg.num_steps_per_env / it_s, it_s * 1e3)
+        samples = n * train_cfg.num_steps_per_env
+        # The storage still holds the last rollout (clear() only rewinds its step counter): update on it again.
+        t0 = time.perf_counter()
+        runner.alg.update()
+        _sync(dev)
+        up_s = time.perf_counter() - t0
+        rows["PPO update"] = (samples / up_s, up_s * 1e3)
+        rows["PPO iteration"] = (samples / it_s, it_s * 1e3)
 
     print(f"\n{env_cfg.task} | {n} envs | {name} | policy {train_cfg.policy} | build {build_s:.1f} s")
     print(f"{'measurement':<20} {'env-steps/s':>14} {'ms / call':>12}")
     for k, (rate, ms) in rows.items():
         print(f"{k:<20} {rate:>14,.0f} {ms:>12.2f}")
+    share = rows["PPO iteration"][0] / rows["physics+depth"][0] if "PPO iteration" in rows else None
+    if share is not None:
+        print(f"PPO iteration at {100 * share:.1f}% of the physics + depth ceiling")
     print(json.dumps({
         "task": env_cfg.task, "num_envs": n, "device": name, "policy": train_cfg.policy,
+        "shared_trunk": train_cfg.shared_trunk, "mixed_precision": train_cfg.mixed_precision,
         **{_KEYS[k]: round(v[0], 1) for k, v in rows.items()},
         "ms_per_call": {k: round(v[1], 3) for k, v in rows.items()},
+        "ppo_iteration_share_of_physics_depth": None if share is None else round(share, 4),
     }))
 
 
