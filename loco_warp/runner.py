@@ -293,7 +293,10 @@ def find_trained_policy(args, task_name: str, train_cfg):
     run_cfg = run_config_of(path)
     if run_cfg:
         train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
-        train_cfg.policy_kwargs = run_cfg.get("train", {}).get("policy_kwargs", {}) or {}
+        train_cfg.policy_kwargs = dict(run_cfg.get("train", {}).get("policy_kwargs", {}) or {})
+        # Runs from before the MLPs became ELU (their saved actor config names no activation) used ReLU.
+        if "activation" not in (run_cfg.get("rsl_rl", {}).get("actor") or {"activation": None}):
+            train_cfg.policy_kwargs.setdefault("activation", "relu")
         # Runs from before the shared trunk existed had separate actor and critic backbones.
         train_cfg.shared_trunk = bool(run_cfg.get("train", {}).get("shared_trunk", False))
     return path, ckpt, run_cfg

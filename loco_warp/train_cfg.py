@@ -38,6 +38,11 @@ class PPOCfg:
     "fixed". Adaptive because the mini-batches are 12x the paper's: a fixed 2e-4 would take 12x fewer steps."""
     desired_kl: float = 0.01
     """Target KL of the adaptive schedule."""
+    max_learning_rate: float = 1e-3
+    """Ceiling of the adaptive schedule (rsl-rl's own is 1e-2). At 1e-2 an H100 Mamba run's ReLU heads died
+    within 2 iterations and the policy output a constant action (see LocoPPO)."""
+    min_learning_rate: float = 1e-5
+    """Floor of the adaptive schedule (rsl-rl's)."""
     use_clipped_value_loss: bool = True
     """Clip the value update like the policy update."""
     normalize_advantage_per_mini_batch: bool = False
@@ -108,6 +113,8 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
             "max_grad_norm": p.max_grad_norm,
             "schedule": p.schedule,
             "desired_kl": p.desired_kl,
+            "max_learning_rate": p.max_learning_rate,
+            "min_learning_rate": p.min_learning_rate,
             "use_clipped_value_loss": p.use_clipped_value_loss,
             "normalize_advantage_per_mini_batch": p.normalize_advantage_per_mini_batch,
         },

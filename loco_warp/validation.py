@@ -110,7 +110,8 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     PPOCfg: {"gamma": UNIT_OPEN_LO, "lam": UNIT_OPEN_LO, "clip_param": POSITIVE, "entropy_coef": NON_NEGATIVE,
              "learning_rate": POSITIVE, "num_learning_epochs": AT_LEAST_ONE, "mini_batch_size": AT_LEAST_ONE,
              "min_mini_batches": AT_LEAST_ONE, "value_loss_coef": NON_NEGATIVE, "max_grad_norm": POSITIVE,
-             "schedule": OneOf(lambda: ("fixed", "adaptive")), "desired_kl": POSITIVE},
+             "schedule": OneOf(lambda: ("fixed", "adaptive")), "desired_kl": POSITIVE,
+             "max_learning_rate": POSITIVE, "min_learning_rate": POSITIVE},
     TrainCfg: {"policy": OneOf(_policies), "num_steps_per_env": AT_LEAST_ONE, "max_iterations": AT_LEAST_ONE,
                "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO},
 }
@@ -124,6 +125,10 @@ def validate_configs(env_cfg: EnvCfg, train_cfg: TrainCfg) -> None:
     _walk(train_cfg, "train", deferred)  # first: env.steps_per_iteration is copied from train.num_steps_per_env
     _walk(env_cfg, "env", deferred)
     _check_cross(env_cfg)
+    ppo = train_cfg.ppo
+    if not ppo.min_learning_rate <= ppo.learning_rate <= ppo.max_learning_rate:
+        raise UserError(f"train.ppo.learning_rate must lie in [min_learning_rate, max_learning_rate] = "
+                        f"[{ppo.min_learning_rate}, {ppo.max_learning_rate}], got {ppo.learning_rate}")
     # Last, as they may import the model code (seconds): every cheaper error is reported before.
     for where, value, choice in deferred:
         names = choice.names()

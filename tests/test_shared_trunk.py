@@ -183,3 +183,44 @@ def test_mixed_precision_trunk_tracks_fp32_and_keeps_fp32_state():
     v = ppo.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
     assert v.dtype == torch.float32
     assert (v - batch.values).abs().max() < 0.05 * batch.values.abs().max() + 1e-3
+
+
+def test_adaptive_learning_rate_stays_under_its_ceiling():
+    """rsl-rl's KL schedule raises the rate x1.5 per mini-batch up to its own 1e-2; LocoPPO bounds it (the
+    default 1e-3). Zero advantages keep the KL ~0, so the schedule raises the rate at every mini-batch."""
+    ppo = _ppo("proprio_mlp", 6, 10, learning_rate=2e-4, schedule="adaptive", desired_kl=0.01,
+               max_learning_rate=1e-3)
+    _rollout(ppo, 6, 10)
+    for _ in range(4):
+        ppo.update()
+    assert ppo.learning_rate == 1e-3
+    assert all(g["lr"] == 1e-3 for g in ppo.optimizer.param_groups)
+    ppo.learning_rate = 1e-9
+    assert ppo.learning_rate == 1e-5  # the floor
+
+
+def test_mlps_are_elu_and_old_relu_runs_load_as_relu(tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from loco_warp.runner import find_trained_policy
+    from loco_warp.train_cfg import TrainCfg
+
+    ppo = _ppo("mamba")
+    assert any(isinstance(m, torch.nn.ELU) for m in ppo.actor.head.modules())
+    assert any(isinstance(m, torch.nn.ELU) for m in ppo.critic.head.modules())
+    assert not any(isinstance(m, torch.nn.ReLU) for m in ppo.actor.head.modules())
+    # A run saved before the activation was configurable (no "activation" in its actor config) plays as ReLU.
+    run = tmp_path / "old_run"
+    run.mkdir()
+    torch.save({"actor_state_dict": {}, "critic_state_dict": {}, "iter": 1}, run / "model_1.pt")
+    (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
+                                                 "rsl_rl": {"actor": {"backbone": "mamba"}}}))
+    cfg = TrainCfg()
+    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
+    assert cfg.policy_kwargs["activation"] == "relu"
+    (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
+                                                 "rsl_rl": {"actor": {"activation": "elu"}}}))
+    cfg = TrainCfg()
+    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
+    assert "activation" not in cfg.policy_kwargs

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from .actor_critic import DepthTokenizer, TokenModel
 from .distributions import TanhGaussianDistribution
-from .shared import SharedTrunkPPO, SharedValueHead
+from .shared import LocoPPO, SharedTrunkPPO, SharedValueHead
 
 POLICIES: dict[str, dict] = {
     "mamba": {"backbone": "mamba"},
@@ -35,17 +35,17 @@ def model_cfgs(policy: str, shared_trunk: bool = True, **overrides) -> tuple[dic
 
     ``shared_trunk`` (the paper's model): the critic is a value head on the actor's trunk, trained by
     :class:`SharedTrunkPPO`. Otherwise the critic is a second, separate TokenModel (same structure, scalar
-    output) and rsl-rl's plain ``PPO`` trains both.
+    output) and :class:`LocoPPO` (rsl-rl's PPO with a bounded adaptive rate) trains both.
     """
     if policy not in POLICIES:
         raise KeyError(f"unknown policy '{policy}'; available: {', '.join(POLICIES)}")
-    base = {"class_name": _CLASS, **POLICIES[policy], **overrides}
+    base = {"class_name": _CLASS, **POLICIES[policy], "activation": "elu", **overrides}
     actor = {**base, "distribution_cfg": dict(_DIST)}
     if shared_trunk:
         critic = {**base, "class_name": "loco_warp.models:SharedValueHead"}
         return actor, critic, "loco_warp.models:SharedTrunkPPO"
-    return actor, dict(base), "PPO"
+    return actor, dict(base), "loco_warp.models:LocoPPO"
 
 
-__all__ = ["POLICIES", "DepthTokenizer", "SharedTrunkPPO", "SharedValueHead", "TanhGaussianDistribution",
+__all__ = ["POLICIES", "DepthTokenizer", "LocoPPO", "SharedTrunkPPO", "SharedValueHead", "TanhGaussianDistribution",
            "TokenModel", "model_cfgs"]

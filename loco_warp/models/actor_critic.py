@@ -27,8 +27,11 @@ from tensordict import TensorDict
 
 from .mamba import MambaBackbone
 
+ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
+"""Activations of the MLPs (proprio encoder, heads) by name."""
 
-def _mlp(sizes, act=nn.ReLU, last_act=True) -> nn.Sequential:
+
+def _mlp(sizes, act=nn.ELU, last_act=True) -> nn.Sequential:
     layers = []
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
@@ -100,11 +103,17 @@ class TokenModel(nn.Module):
         scan_impl: str = "auto",
         checkpoint_layers: bool = True,
         mixed_precision: bool = False,
+        activation: str = "elu",
         distribution_cfg: dict | None = None,
     ) -> None:
         super().__init__()
         if backbone not in ("mamba", "transformer", "concat", "mlp"):
             raise ValueError(f"unknown backbone '{backbone}'")
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation '{activation}'; available: {', '.join(ACTIVATIONS)}")
+        # ELU (rsl-rl's default) because ReLU heads died: on an H100 run at the adaptive schedule's 1e-2 cap,
+        # 0 of 256 units of the policy head's second layer fired on any state, so the action was a constant.
+        act = ACTIVATIONS[activation]
         self.proprio_key, self.depth_key = select_groups(obs, obs_groups[obs_set], use_proprio, use_depth)
         self.backbone_type = backbone
         self.is_recurrent = backbone == "mamba"
@@ -118,7 +127,7 @@ class TokenModel(nn.Module):
         if self.proprio_key is not None:
             p_dim = obs[self.proprio_key].shape[-1]
             self.proprio_dim = p_dim
-            self.proprio_enc = nn.Sequential(_mlp((p_dim, *proprio_hidden)), nn.Linear(proprio_hidden[-1], d))
+            self.proprio_enc = nn.Sequential(_mlp((p_dim, *proprio_hidden), act), nn.Linear(proprio_hidden[-1], d))
         if self.depth_key is not None:
             c, h, w = obs[self.depth_key].shape[1:]
             self.depth_shape = (c, h, w)
@@ -149,7 +158,7 @@ class TokenModel(nn.Module):
         else:
             self.distribution = None
             head_out = output_dim
-        self.head = nn.Sequential(_mlp((pooled, *head_hidden)), nn.Linear(head_hidden[-1], head_out))
+        self.head = nn.Sequential(_mlp((pooled, *head_hidden), act), nn.Linear(head_hidden[-1], head_out))
         if self.distribution is not None:  # small initial actions
             nn.init.normal_(self.head[-1].weight, std=0.01)
             nn.init.zeros_(self.head[-1].bias)

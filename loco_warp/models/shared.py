@@ -23,7 +23,7 @@ import torch.nn as nn
 from rsl_rl.algorithms import PPO
 from tensordict import TensorDict
 
-from .actor_critic import TokenModel, _mlp, select_groups
+from .actor_critic import ACTIVATIONS, TokenModel, _mlp, select_groups
 
 
 class SharedValueHead(nn.Module):
@@ -41,12 +41,14 @@ class SharedValueHead(nn.Module):
         use_depth: bool = True,
         d_model: int = 128,
         head_hidden: tuple[int, ...] = (256, 256),
+        activation: str = "elu",
         **trunk_kwargs,  # the rest of the actor's settings; the trunk lives in the actor
     ) -> None:
         super().__init__()
         p, d = select_groups(obs, obs_groups[obs_set], use_proprio, use_depth)
         self.in_dim = d_model * ((p is not None) + (d is not None))
-        self.head = nn.Sequential(_mlp((self.in_dim, *head_hidden)), nn.Linear(head_hidden[-1], output_dim))
+        act = ACTIVATIONS[activation]
+        self.head = nn.Sequential(_mlp((self.in_dim, *head_hidden), act), nn.Linear(head_hidden[-1], output_dim))
         self._trunk: list[TokenModel] = []  # a list, so the actor is not registered as a sub-module
 
     def attach(self, actor: TokenModel) -> None:
@@ -89,7 +91,32 @@ class SharedValueHead(nn.Module):
         pass
 
 
-class SharedTrunkPPO(PPO):
+class LocoPPO(PPO):
+    """rsl-rl PPO whose adaptive learning rate stays in ``[min_learning_rate, max_learning_rate]``.
+
+    rsl-rl's KL schedule multiplies the rate by 1.5 per mini-batch while the KL is below half its target and
+    caps it at 1e-2, i.e. it reaches the cap within one iteration of 24 mini-batches. Measured on an H100
+    (thin_obstacle, 4096 envs, Mamba): the rate sat at 1e-2 from iteration 2 to 50, the heads' ReLUs died
+    (no unit of the policy head's second layer fired on any state) and every episode ended in a fall.
+    """
+
+    def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
+                 **kwargs) -> None:
+        self._lr_bounds = (min_learning_rate, max_learning_rate)
+        super().__init__(actor, critic, storage, **kwargs)
+
+    @property
+    def learning_rate(self) -> float:
+        return self._learning_rate
+
+    @learning_rate.setter
+    def learning_rate(self, value: float) -> None:
+        # rsl-rl writes the new rate here and then copies it into the optimizer: clamping here bounds both.
+        lo, hi = getattr(self, "_lr_bounds", (0.0, float("inf")))
+        self._learning_rate = min(hi, max(lo, float(value)))
+
+
+class SharedTrunkPPO(LocoPPO):
     """rsl-rl PPO for a :class:`TokenModel` actor and a :class:`SharedValueHead` critic (one trunk)."""
 
     def __init__(self, actor, critic, storage, **kwargs) -> None:
