@@ -107,6 +107,25 @@ def is_out_of_memory(e: BaseException) -> bool:
 _LOCO_RUNNER = None
 
 
+BLIND_SPREAD = 1e-4
+"""Action spread below which the policy counts as blind (its mean action the same for every state)."""
+
+
+def action_spread(storage) -> float | None:
+    """Std across envs of the mean action ``tanh(mu)`` of the last rollout, averaged over steps and joints.
+
+    0 means a constant policy: on an H100 run whose ReLU heads had died it read 0.0000 while rsl-rl's
+    ``mean_policy_std`` looked healthy. None when the storage holds no distribution parameters yet.
+    """
+    params = getattr(storage, "distribution_params", None)
+    if not params:
+        return None
+    mean = params[0]  # [T, N, A] pre-squash mean
+    if mean.dim() != 3 or mean.shape[1] < 2:
+        return None
+    return float(mean.tanh().std(dim=1).mean())
+
+
 def loco_runner_class():
     """:class:`LocoRunner`, defined on first use (importing rsl-rl takes seconds; the scripts check their
     inputs first)."""
@@ -132,6 +151,8 @@ def loco_runner_class():
             super().__init__(env, train_cfg, log_dir=log_dir, device=device)
             self.keep_checkpoints = keep_checkpoints
             self.iteration_callbacks.append(LocoRunner._check_policy_finite)
+            self.iteration_callbacks.append(LocoRunner._log_action_spread)
+            self._blind_warned = False
 
         # --- checkpoints -------------------------------------------------------------------------------
         def save(self, path: str, infos: dict | None = None) -> None:
@@ -238,6 +259,20 @@ def loco_runner_class():
             return TrainingError(f"training stopped in iteration {it}: {what}; nothing was saved over the last "
                                  f"good checkpoint ({self._last_checkpoint()}). Try a lower "
                                  f"train.ppo.learning_rate or train.ppo.max_grad_norm")
+
+        @staticmethod
+        def _log_action_spread(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
+            """Iteration callback: log ``Model/action_spread`` (see :func:`action_spread`) and warn once if the
+            policy's mean action stopped depending on the state."""
+            spread = action_spread(runner.alg.storage)
+            if spread is None:
+                return
+            stats_dict["Model/action_spread"] = spread
+            if spread < BLIND_SPREAD and it > 0 and not runner._blind_warned:
+                runner._blind_warned = True
+                print(f"warning: iteration {it}: the mean action is the same in every env (spread {spread:.1e}): "
+                      f"the policy no longer reads its observations (dead units?); try a lower "
+                      f"train.ppo.max_learning_rate", flush=True)
 
         @staticmethod
         def _check_policy_finite(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:

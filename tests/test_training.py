@@ -29,3 +29,29 @@ def test_policy_trains_two_iterations(small_env, policy, tmp_path):
     assert runner.current_learning_iteration == 1
     assert (tmp_path / "model_1.pt").exists()
     assert runner.alg.get_policy().is_recurrent == policy.startswith("mamba")
+
+
+def test_action_spread_reads_a_blind_policy_as_zero(small_env, tmp_path):
+    """Model/action_spread: 0 for a constant mean action (dead heads), > 0 for a state-dependent one."""
+    from types import SimpleNamespace
+
+    from loco_warp.runner import action_spread
+
+    t, n, a = 8, 4, 12
+    varying = torch.randn(t, n, a)
+    assert action_spread(SimpleNamespace(distribution_params=(varying, torch.ones(t, n, a)))) > 0.1
+    const = torch.randn(1, 1, a).expand(t, n, a)
+    assert action_spread(SimpleNamespace(distribution_params=(const, torch.ones(t, n, a)))) == 0.0
+    assert action_spread(SimpleNamespace(distribution_params=None)) is None
+    # A real run logs it every iteration, and warns once when the policy goes blind.
+    cfg = TrainCfg(policy="proprio_mlp", num_steps_per_env=8, save_interval=1,
+                   policy_kwargs={"proprio_hidden": (32,), "head_hidden": (32,)})
+    runner, _ = make_runner(small_env, cfg, log_dir=str(tmp_path))
+    seen = []
+    runner.iteration_callbacks.append(lambda r, it, ld, sd: seen.append(sd.get("Model/action_spread")))
+    runner.learn(1)
+    assert seen and seen[0] > 0
+    with torch.no_grad():  # make the policy head's output constant: last layer weights 0
+        runner.alg.actor.head[-1].weight.zero_()
+    runner.learn(1)  # its rollout ran the constant policy (the update after it may revive the head)
+    assert seen[-1] < 1e-6 and runner._blind_warned
