@@ -126,6 +126,16 @@ def action_spread(storage) -> float | None:
     return float(mean.tanh().std(dim=1).mean())
 
 
+def padding_waste(dones) -> float:
+    """Share of the positions a recurrent PPO update scans that are padding: rsl-rl cuts the rollout's
+    ``[T, N]`` env sequences at every done into trajectories and pads each to the longest (T when any env ran
+    the whole rollout), so ``1 - T N / (K T)`` with K trajectories = N + dones in steps 0..T-2."""
+    d = dones.reshape(dones.shape[0], -1)
+    n = d.shape[1]
+    k = n + int(d[:-1].bool().sum())
+    return 1.0 - n / k
+
+
 def loco_runner_class():
     """:class:`LocoRunner`, defined on first use (importing rsl-rl takes seconds; the scripts check their
     inputs first)."""
@@ -264,7 +274,10 @@ def loco_runner_class():
         def _log_action_spread(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
             """Iteration callback: log ``Model/action_spread`` (see :func:`action_spread`) and warn once if the
             policy's mean action stopped depending on the state."""
-            spread = action_spread(runner.alg.storage)
+            storage = runner.alg.storage
+            if runner.alg.actor.is_recurrent and getattr(storage, "dones", None) is not None:
+                stats_dict["Performance/padding_waste"] = padding_waste(storage.dones)
+            spread = action_spread(storage)
             if spread is None:
                 return
             stats_dict["Model/action_spread"] = spread

@@ -55,3 +55,13 @@ def test_action_spread_reads_a_blind_policy_as_zero(small_env, tmp_path):
         runner.alg.actor.head[-1].weight.zero_()
     runner.learn(1)  # its rollout ran the constant policy (the update after it may revive the head)
     assert seen[-1] < 1e-6 and runner._blind_warned
+
+
+def test_padding_waste_counts_the_split_trajectories():
+    from loco_warp.runner import padding_waste
+
+    dones = torch.zeros(24, 4, 1)
+    assert padding_waste(dones) == 0.0
+    dones[5, 0] = 1  # env 0 splits in 2: 5 trajectories x 24 slots hold 96 steps -> 1 - 4/5 padding
+    dones[23, 1] = 1  # a done at the last step starts no trajectory inside this rollout
+    assert abs(padding_waste(dones) - 0.2) < 1e-9
