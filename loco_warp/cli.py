@@ -76,8 +76,9 @@ def make_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="random seed")
     p.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda if available)")
     p.add_argument(
-        "--set", nargs="*", default=[], metavar="PATH=VALUE",
-        help="override any config field, e.g. env.obstacles.num_obstacles=16 train.ppo.learning_rate=1e-4",
+        "--set", nargs="*", action="extend", default=[], metavar="PATH=VALUE",
+        help="override any config field, e.g. env.obstacles.num_obstacles=16 train.ppo.learning_rate=1e-4 "
+             "(repeatable: every --set adds to the list)",
     )
     return p
 

@@ -174,3 +174,18 @@ def test_train_script_fails_fast_with_one_line(assignment, needle, tmp_path):
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], r.stderr[-2000:]
     assert not os.listdir(tmp_path)  # failed before the run folder (made just before the env) existed
     assert seconds < 30, seconds  # imports only (~5-12 s on a loaded 2-core CPU); building the env takes longer
+
+
+def test_repeated_set_flags_accumulate():
+    from loco_warp.cli import make_parser
+
+    args = make_parser("x").parse_args(["--set", "train.save_interval=5", "env.camera.enabled=False",
+                                        "--set", "train.ppo.max_learning_rate=5e-4"])
+    _, env_cfg, train_cfg = build_configs(args)
+    assert train_cfg.save_interval == 5 and env_cfg.camera.enabled is False
+    assert train_cfg.ppo.max_learning_rate == 5e-4
+
+
+def test_learning_rate_must_lie_within_its_bounds():
+    assert "train.ppo.learning_rate" in fails("train.ppo.learning_rate=5e-3")  # above the 1e-3 ceiling
+    configs("train.ppo.learning_rate=5e-3", "train.ppo.max_learning_rate=1e-2")
