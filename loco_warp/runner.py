@@ -161,7 +161,7 @@ def loco_runner_class():
             super().__init__(env, train_cfg, log_dir=log_dir, device=device)
             self.keep_checkpoints = keep_checkpoints
             self.iteration_callbacks.append(LocoRunner._check_policy_finite)
-            self.iteration_callbacks.append(LocoRunner._log_action_spread)
+            self.iteration_callbacks.append(LocoRunner._log_rollout_health)
             self._blind_warned = False
 
         # --- checkpoints -------------------------------------------------------------------------------
@@ -271,9 +271,10 @@ def loco_runner_class():
                                  f"train.ppo.learning_rate or train.ppo.max_grad_norm")
 
         @staticmethod
-        def _log_action_spread(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
-            """Iteration callback: log ``Model/action_spread`` (see :func:`action_spread`) and warn once if the
-            policy's mean action stopped depending on the state."""
+        def _log_rollout_health(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
+            """Iteration callback: log ``Model/action_spread`` (:func:`action_spread`; warn once if the policy's
+            mean action stopped depending on the state) and, for recurrent policies,
+            ``Performance/padding_waste`` (:func:`padding_waste`). Two host syncs per iteration."""
             storage = runner.alg.storage
             if runner.alg.actor.is_recurrent and getattr(storage, "dones", None) is not None:
                 stats_dict["Performance/padding_waste"] = padding_waste(storage.dones)
