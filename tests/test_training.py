@@ -65,3 +65,16 @@ def test_padding_waste_counts_the_split_trajectories():
     dones[5, 0] = 1  # env 0 splits in 2: 5 trajectories x 24 slots hold 96 steps -> 1 - 4/5 padding
     dones[23, 1] = 1  # a done at the last step starts no trajectory inside this rollout
     assert abs(padding_waste(dones) - 0.2) < 1e-9
+
+
+def test_mixed_precision_trains_through_the_runner(small_env, tmp_path):
+    """train.mixed_precision=True reaches the model (bf16 autocast of the trunk) and PPO still trains."""
+    cfg = TrainCfg(policy="mamba", num_steps_per_env=8, save_interval=1, mixed_precision=True,
+                   policy_kwargs={"d_model": 32, "proprio_hidden": (32,), "head_hidden": (32,)})
+    runner, rsl_cfg = make_runner(small_env, cfg, log_dir=str(tmp_path))
+    assert rsl_cfg["actor"]["mixed_precision"] is True and runner.alg.actor.mixed_precision
+    before = {k: v.clone() for k, v in runner.alg.get_policy().state_dict().items()}
+    runner.learn(2)
+    after = runner.alg.get_policy().state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    assert all(torch.isfinite(v).all() for v in after.values() if v.is_floating_point())
