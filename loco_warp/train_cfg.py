@@ -58,6 +58,8 @@ class TrainCfg:
     shared_trunk: bool = True
     """One backbone whose h_t feeds a policy head and a value head (the paper's model, trained by
     ``SharedTrunkPPO``); False builds a separate critic with its own encoders and backbone."""
+    init_noise_std: float = 0.6
+    """Initial std of the pre-tanh Gaussian of the actions (learned afterwards; rsl-rl's ``init_noise_std``)."""
     mixed_precision: bool = False
     """bf16 autocast of the policy trunk in the rollout and the update (matmuls and convs in bf16; the scan,
     layer norms, recurrent state, heads and distribution in fp32). Off by default until a learning curve
@@ -91,7 +93,8 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
     p = cfg.ppo
     samples = num_envs * cfg.num_steps_per_env
     kwargs = {"mixed_precision": True, **cfg.policy_kwargs} if cfg.mixed_precision else dict(cfg.policy_kwargs)
-    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk, **kwargs)
+    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk,
+                                          init_noise_std=cfg.init_noise_std, **kwargs)
     num_mini_batches = min(num_envs, max(p.min_mini_batches, math.ceil(samples / p.mini_batch_size)))
     return {
         "num_steps_per_env": cfg.num_steps_per_env,

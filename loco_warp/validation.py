@@ -113,7 +113,7 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
              "schedule": OneOf(lambda: ("fixed", "adaptive")), "desired_kl": POSITIVE,
              "max_learning_rate": POSITIVE, "min_learning_rate": POSITIVE},
     TrainCfg: {"policy": OneOf(_policies), "num_steps_per_env": AT_LEAST_ONE, "max_iterations": AT_LEAST_ONE,
-               "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO},
+               "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": POSITIVE},
 }
 """Per-class, per-field limits beyond the type: a :class:`Bound` for numbers (each element of a tuple) or a
 :class:`OneOf` for names. Entries for fields a class does not have are ignored (tests keep the table current)."""

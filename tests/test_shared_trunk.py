@@ -224,3 +224,13 @@ def test_mlps_are_elu_and_old_relu_runs_load_as_relu(tmp_path):
     cfg = TrainCfg()
     find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
     assert "activation" not in cfg.policy_kwargs
+
+
+def test_init_noise_std_sets_the_initial_action_std():
+    from loco_warp.train_cfg import TrainCfg, to_rsl_rl
+
+    actor_cfg = to_rsl_rl(TrainCfg(policy="proprio_mlp", init_noise_std=0.3, policy_kwargs=SMALL), 6)["actor"]
+    cls, cfg = resolve_class(actor_cfg)
+    actor = cls(_obs(6), GROUPS, "actor", 12, **cfg)
+    actor(_obs(6), stochastic_output=True)
+    assert torch.allclose(actor.output_std, torch.full_like(actor.output_std, 0.3))

@@ -27,10 +27,11 @@ POLICIES: dict[str, dict] = {
 """Constructor arguments of :class:`TokenModel` per ``--policy`` name."""
 
 _CLASS = "loco_warp.models:TokenModel"
-_DIST = {"class_name": "loco_warp.models:TanhGaussianDistribution", "init_std": 0.6}
+_DIST = {"class_name": "loco_warp.models:TanhGaussianDistribution"}
 
 
-def model_cfgs(policy: str, shared_trunk: bool = True, **overrides) -> tuple[dict, dict, str]:
+def model_cfgs(policy: str, shared_trunk: bool = True, init_noise_std: float = 0.6,
+               **overrides) -> tuple[dict, dict, str]:
     """rsl-rl ``actor`` and ``critic`` config dicts for ``policy`` and the algorithm class to train them.
 
     ``shared_trunk`` (the paper's model): the critic is a value head on the actor's trunk, trained by
@@ -40,7 +41,7 @@ def model_cfgs(policy: str, shared_trunk: bool = True, **overrides) -> tuple[dic
     if policy not in POLICIES:
         raise KeyError(f"unknown policy '{policy}'; available: {', '.join(POLICIES)}")
     base = {"class_name": _CLASS, **POLICIES[policy], "activation": "elu", **overrides}
-    actor = {**base, "distribution_cfg": dict(_DIST)}
+    actor = {**base, "distribution_cfg": {**_DIST, "init_std": init_noise_std}}
     if shared_trunk:
         critic = {**base, "class_name": "loco_warp.models:SharedValueHead"}
         return actor, critic, "loco_warp.models:SharedTrunkPPO"
