@@ -111,6 +111,19 @@ class EpisodeRecorder:
         return out
 
 
+class StochasticPolicy:
+    """An rsl-rl policy model that samples its actions (the training-time behaviour) instead of taking the mean."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy
+
+    def __call__(self, obs):
+        return self.policy(obs, stochastic_output=True)
+
+    def reset(self, dones=None) -> None:
+        self.policy.reset(dones)
+
+
 def run_episodes(env, policy: Callable, episodes: int) -> dict[str, np.ndarray]:
     """Roll ``policy`` (obs -> actions; its ``reset(dones)`` is called after every step) in a freshly built
     ``env`` until exactly ``episodes`` episodes ended (see the module docstring). Returns the per-episode arrays of
@@ -191,7 +204,8 @@ def markdown_table(rows: Iterable[dict], label_cols: dict[str, str], rate_pm: bo
 def evaluation_markdown(report: dict) -> str:
     """The markdown of an evaluation report (the dict written as JSON by scripts/evaluate.py)."""
     meta = report["meta"]
-    out = [f"# Evaluation ({meta['episodes']} episodes per run and task, seed {meta['seed']}, deterministic policy)",
+    out = [f"# Evaluation ({meta['episodes']} episodes per run and task, seed {meta['seed']}, "
+           f"{meta.get('policy_output', 'deterministic')} policy)",
            "", "Per run (± = std over episodes; collisions over the episodes that met an obstacle):", ""]
     labels = {"task": "task", "policy": "policy", "train_task": "trained on"}
     out.append(markdown_table(report["runs"], {**labels, "run": "run", "episodes": "episodes"}, rate_pm=False))

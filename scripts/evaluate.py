@@ -1,6 +1,7 @@
 """Evaluate trained policies: the deterministic policy over N full episodes per task, with the paper's metrics.
 
     python scripts/evaluate.py --checkpoint RUN [RUN ...] [--task T ...] [--episodes 256] [--seed S] [--out DIR]
+                               [--stochastic]
 
 Each RUN is a checkpoint file or a run folder (its newest checkpoint); without --checkpoint the newest run of
 the (first) --task under --log_root. --task defaults to the training task(s) saved in the runs' config.json; a
@@ -10,6 +11,7 @@ see loco_warp/evaluation.py). Reports mean +- std of return, distance [m], colli
 episodes that met an obstacle, as the paper does), fall rate, speed [m/s] and episode length, per run and, for
 several runs of one policy (seeds), as mean +- std over runs. Writes eval.json (every episode's values too) and
 eval.md to --out (default: the first checkpoint's run folder), never overwriting: eval_1.json, ... instead.
+``--stochastic`` samples the actions as in training (seeded by --seed) instead of taking the mean action.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from loco_warp.cli import UserError, make_parser, positive_int, run_main
 from loco_warp.env import resolve_device
 from loco_warp.evaluation import (
     METRICS,
+    StochasticPolicy,
     aggregate,
     evaluation_markdown,
     run_episodes,
@@ -59,6 +62,8 @@ def main() -> None:
     p.add_argument("--log_root", default="logs", help="where to look for the latest run without --checkpoint")
     p.add_argument("--episodes", type=positive_int, default=256, help="episodes per run and task")
     p.add_argument("--out", default=None, metavar="DIR", help="where eval.json / eval.md go")
+    p.add_argument("--stochastic", action="store_true",
+                   help="sample the actions as in training instead of the deterministic mean action")
     args = p.parse_args()
     try:
         args.device = resolve_device(args.device)
@@ -102,6 +107,11 @@ def main() -> None:
             runner, _ = make_runner(env, train_cfg, log_dir=None)
             load_into_runner(runner, path, ckpt, load_optimizer=False)
             policy = runner.get_inference_policy(env.device)
+            if args.stochastic:
+                import torch
+
+                torch.manual_seed(env_cfg.seed)  # the action samples, reproducible per run
+                policy = StochasticPolicy(policy)
             t0 = time.time()
             per_episode = run_episodes(env, policy, args.episodes)
             seconds = time.time() - t0
@@ -127,7 +137,8 @@ def main() -> None:
         "meta": {
             "episodes": args.episodes, "seed": seed, "num_envs": args.num_envs, "device": args.device,
             "overrides": args.set, "command": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "policy_output": "deterministic", "std": "population (ddof=0): over episodes per run, over runs' means",
+            "policy_output": "stochastic" if args.stochastic else "deterministic",
+            "std": "population (ddof=0): over episodes per run, over runs' means",
             "episode_selection": "per-env quotas of consecutive episodes from the env's start, every one complete",
             "metrics": METRICS,
         },

@@ -301,3 +301,29 @@ def test_plot_writes_curves_for_one_and_for_two_runs(seeds, tmp_path):
             im = np.asarray(Image.open(tmp_path / f"curves_{axis}{suffix}.png").convert("L"))
             assert im.shape[1] > 500 and np.unique(im).size > 10, (axis, suffix)  # not blank
     _one_line_error(run("plot.py", str(tmp_path)), "no tensorboard run")
+
+
+def test_stochastic_evaluation_samples_and_says_so(seeds, tmp_path):
+    from loco_warp.evaluation import StochasticPolicy
+
+    class Mean:  # a stand-in rsl-rl policy: mean 0, or a sample when asked for one
+        resets = 0
+
+        def __call__(self, obs, stochastic_output=False):
+            return torch.randn(3) if stochastic_output else torch.zeros(3)
+
+        def reset(self, dones=None):
+            Mean.resets += 1
+
+    sp = StochasticPolicy(Mean())
+    assert not torch.equal(sp(None), sp(None))
+    sp.reset(None)
+    assert Mean.resets == 1
+    _, runs = seeds
+    r = run("evaluate.py", "--checkpoint", runs[0], "--episodes", "2", "--num_envs", "2", "--device", "cpu",
+            "--out", str(tmp_path), "--stochastic", *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads((tmp_path / "eval.json").read_text())
+    assert report["meta"]["policy_output"] == "stochastic"
+    assert "stochastic policy" in (tmp_path / "eval.md").read_text()
+    _check_run(report["runs"][0], 2, 2)
