@@ -41,10 +41,17 @@ def main() -> None:
     resume_path = ckpt = None
     if args.checkpoint or args.resume:  # read and check the checkpoint before building the env
         resume_path, ckpt = find_checkpoint(args.checkpoint, args.log_root, spec.name)
-        saved_policy = (run_config_of(resume_path) or {}).get("policy")
+        saved = run_config_of(resume_path) or {}
+        saved_policy = saved.get("policy")
         if saved_policy and saved_policy != train_cfg.policy:
             raise UserError(f"checkpoint '{resume_path}' was trained with --policy {saved_policy}, this run uses "
                             f"--policy {train_cfg.policy}")
+        saved_actor = (saved.get("rsl_rl") or {}).get("actor")
+        if saved_actor is not None:  # runs saved before the activation was configurable used ReLU
+            act, ours = saved_actor.get("activation", "relu"), train_cfg.policy_kwargs.get("activation", "elu")
+            if act != ours:
+                raise UserError(f"checkpoint '{resume_path}' was trained with {act} MLPs, this run builds {ours}: "
+                                f"add --set \"train.policy_kwargs={{'activation': '{act}'}}\"")
 
     existed = bool(args.log_dir) and os.path.isdir(args.log_dir)
     log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)  # never an old run's folder
