@@ -335,6 +335,13 @@ def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
         )
 
 
+def saved_activation(run_cfg: dict | None) -> str | None:
+    """MLP activation a saved run was trained with; runs from before it was configurable (their saved actor
+    config names none) used ReLU. None without a saved actor config."""
+    actor = ((run_cfg or {}).get("rsl_rl") or {}).get("actor")
+    return None if actor is None else actor.get("activation", "relu")
+
+
 def find_trained_policy(args, task_name: str, train_cfg):
     """Checkpoint of ``--checkpoint`` (file or run folder) or the newest run of the task; the policy settings
     saved beside it replace the task's defaults. Returns (path, checkpoint dict, saved run config or None)."""
@@ -343,8 +350,7 @@ def find_trained_policy(args, task_name: str, train_cfg):
     if run_cfg:
         train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
         train_cfg.policy_kwargs = dict(run_cfg.get("train", {}).get("policy_kwargs", {}) or {})
-        # Runs from before the MLPs became ELU (their saved actor config names no activation) used ReLU.
-        if "activation" not in (run_cfg.get("rsl_rl", {}).get("actor") or {"activation": None}):
+        if saved_activation(run_cfg) == "relu":
             train_cfg.policy_kwargs.setdefault("activation", "relu")
         # Runs from before the shared trunk existed had separate actor and critic backbones.
         train_cfg.shared_trunk = bool(run_cfg.get("train", {}).get("shared_trunk", False))

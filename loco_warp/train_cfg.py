@@ -39,8 +39,8 @@ class PPOCfg:
     desired_kl: float = 0.01
     """Target KL of the adaptive schedule."""
     max_learning_rate: float = 1e-3
-    """Ceiling of the adaptive schedule (rsl-rl's own is 1e-2). At 1e-2 an H100 Mamba run's ReLU heads died
-    within 2 iterations and the policy output a constant action (see LocoPPO)."""
+    """Ceiling of the adaptive schedule (rsl-rl's own is 1e-2). An H100 Mamba run reached 1e-2 by iteration 2; by
+    iteration 5 its ReLU heads were dead and the policy output a constant action (see LocoPPO)."""
     min_learning_rate: float = 1e-5
     """Floor of the adaptive schedule (rsl-rl's)."""
     use_clipped_value_loss: bool = True

@@ -20,7 +20,7 @@ from loco_warp.cli import (
     run_config_of,
     run_main,
 )
-from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner, save_run_config
+from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner, save_run_config, saved_activation
 
 
 def main() -> None:
@@ -46,12 +46,10 @@ def main() -> None:
         if saved_policy and saved_policy != train_cfg.policy:
             raise UserError(f"checkpoint '{resume_path}' was trained with --policy {saved_policy}, this run uses "
                             f"--policy {train_cfg.policy}")
-        saved_actor = (saved.get("rsl_rl") or {}).get("actor")
-        if saved_actor is not None:  # runs saved before the activation was configurable used ReLU
-            act, ours = saved_actor.get("activation", "relu"), train_cfg.policy_kwargs.get("activation", "elu")
-            if act != ours:
-                raise UserError(f"checkpoint '{resume_path}' was trained with {act} MLPs, this run builds {ours}: "
-                                f"add --set \"train.policy_kwargs={{'activation': '{act}'}}\"")
+        act, ours = saved_activation(saved), train_cfg.policy_kwargs.get("activation", "elu")
+        if act is not None and act != ours:
+            raise UserError(f"checkpoint '{resume_path}' was trained with {act} MLPs, this run builds {ours}: "
+                            f"add --set \"train.policy_kwargs={{'activation': '{act}'}}\"")
 
     existed = bool(args.log_dir) and os.path.isdir(args.log_dir)
     log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)  # never an old run's folder
