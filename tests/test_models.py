@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
-from loco_warp.models.mamba import MambaBackbone
+from loco_warp.models.mamba import MambaBackbone, MambaLayer
 from loco_warp.models.scan import ChunkedScan, WarpScan, scan_reference
 
 
@@ -38,6 +38,21 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
     g2 = torch.autograd.grad((y2, h2), xs, (gy.float(), gh.float()))
     for a, b in zip(g2, g_ref, strict=True):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+
+
+@pytest.mark.parametrize("L", [1, 2, 9])  # shorter than, equal to and longer than the K-1 = 3 carried inputs
+def test_shifted_causal_conv_equals_conv1d(L):
+    torch.manual_seed(0)
+    layer = MambaLayer(8).double()
+    x = torch.randn(3, L, layer.d_inner, dtype=torch.float64, requires_grad=True)
+    conv = torch.randn(3, layer.d_inner, layer.d_conv - 1, dtype=torch.float64)
+    ref, ref_state = layer.causal_conv(x, conv, shifted=False)
+    out, state = layer.causal_conv(x, conv, shifted=True)
+    assert (out - ref).abs().max() < 1e-12 and torch.equal(state, ref_state)
+    g = torch.randn_like(ref)
+    params = [x, layer.conv_weight, layer.conv_bias]
+    for a, b in zip(torch.autograd.grad(out, params, g), torch.autograd.grad(ref, params, g), strict=True):
+        assert (a - b).abs().max() < 1e-12
 
 
 @pytest.mark.parametrize("scan_impl", ["chunked", "warp"])

@@ -63,6 +63,8 @@ class DepthTokenizer(nn.Module):
         self.num_tokens = num_tokens
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
+        if depth.device.type == "cpu":  # oneDNN's channels-last convolutions (2 cores, 384 images: 220 -> 157 ms)
+            depth = depth.contiguous(memory_format=torch.channels_last)
         x = self.patch(self.stem(depth))  # [B, d, gh, gw]
         return x.flatten(2).transpose(1, 2)  # [B, T_v, d]
 

@@ -43,57 +43,97 @@ def scan_reference(u, dt, dt_bias, A, B, C, D, h0):
     return torch.stack(ys, dim=1), h
 
 
-def _scan_no_grad(u, delta, A, B, C, D, h, keep_every: int | None):
-    """Loop without autograd; returns y, last state and the states at every ``keep_every``-th token."""
-    ys, kept = [], []
-    for t, (u_t, d_t, b_t, c_t) in enumerate(zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1), strict=True)):
-        if keep_every and t % keep_every == 0:
-            kept.append(h)
-        h = torch.exp(d_t[..., None] * A) * h + (d_t * u_t)[..., None] * b_t[:, None, :]
-        ys.append((h * c_t[:, None, :]).sum(-1) + D * u_t)
-    return torch.stack(ys, dim=1), h, kept
+def _chunk_states(delta, du, A, B, h, t0, t1, dA, hs):
+    """Decays ``exp(Delta_t A)`` into ``dA[:k]`` and states ``h_t = exp(Delta_t A) h_{t-1} + Delta_t u_t B_t``
+    into ``hs[:k]`` of the time-major tokens ``[t0, t1)`` (k of them) from state ``h``: the decays and inputs of
+    the chunk at once, then one fused multiply-add per token."""
+    k = t1 - t0
+    dA, hs = dA[:k], hs[:k]
+    torch.mul(delta[t0:t1, :, :, None], A, out=dA).exp_()
+    torch.mul(du[t0:t1, :, :, None], B[t0:t1, :, None, :], out=hs)
+    for i in range(k):
+        hs[i].addcmul_(dA[i], h)
+        h = hs[i]
+    return dA, hs
 
 
 class ChunkedScan(torch.autograd.Function):
-    """Chunk-checkpointed scan in plain torch (CPU fallback and any d_state)."""
+    """Chunk-checkpointed scan in plain torch (CPU fallback and any d_state).
+
+    Time-major ``[L, Bt, ...]`` inside, so that every token's ``[Bt, E, N]`` state is contiguous. Forward: chunk
+    by chunk (CHUNK tokens), :func:`_chunk_states` and the chunk's outputs at once; only the states at chunk
+    starts are kept. Backward: per chunk (last first), the chunk's decays and states are recomputed the same way,
+    the state adjoint runs back one token at a time (two fused ops per token), and the chunk's gradients are
+    formed from its states and adjoints at once (the analytic gradient of :func:`scan_reference`). Extra memory:
+    four ``[CHUNK, Bt, E, N]`` buffers.
+    """
 
     @staticmethod
     def forward(ctx, u, dt, dt_bias, A, B, C, D, h0):
         with torch.no_grad():
-            delta = F.softplus(dt + dt_bias)
-            y, h_last, kept = _scan_no_grad(u, delta, A, B, C, D, h0, CHUNK)
-        ctx.save_for_backward(u, dt, dt_bias, A, B, C, D, *kept)
-        return y, h_last
+            bt, L, e = u.shape
+            n = A.shape[-1]
+            pre = (dt.transpose(0, 1) + dt_bias).contiguous()  # time-major [L, Bt, E]
+            delta = F.softplus(pre)
+            u_tm = u.transpose(0, 1).contiguous()
+            du = delta * u_tm
+            B_tm, C_tm = B.transpose(0, 1).contiguous(), C.transpose(0, 1).contiguous()
+            y = torch.empty(L, bt, e, dtype=u.dtype, device=u.device)
+            dA = torch.empty(CHUNK, bt, e, n, dtype=u.dtype, device=u.device)
+            hs = torch.empty(2, CHUNK, bt, e, n, dtype=u.dtype, device=u.device)  # alternating: h is the last one
+            kept, h = [], h0
+            for c, t0 in enumerate(range(0, L, CHUNK)):
+                t1 = min(L, t0 + CHUNK)
+                kept.append(h if c == 0 else h.clone())
+                _, hs_c = _chunk_states(delta, du, A, B_tm, h, t0, t1, dA, hs[c % 2])
+                torch.matmul(hs_c, C_tm[t0:t1, :, :, None], out=y[t0:t1, :, :, None])  # <C_t, h_t>
+                h = hs_c[-1]
+            y.addcmul_(u_tm, D)
+            h = h.clone()
+        ctx.save_for_backward(u_tm, pre, A, B_tm, C_tm, D, *kept)
+        return y.transpose(0, 1).contiguous(), h
 
     @staticmethod
     def backward(ctx, gy, gh_last):
-        u, dt, dt_bias, A, B, C, D, *kept = ctx.saved_tensors
-        L = u.shape[1]
-        grads = [torch.zeros_like(x) for x in (u, dt, dt_bias, A, B, C, D)]
-        gh = gh_last if gh_last is not None else torch.zeros_like(kept[0])
-        if gy is None:
-            gy = torch.zeros(u.shape, dtype=u.dtype, device=u.device)
+        u_tm, pre, A, B_tm, C_tm, D, *kept = ctx.saved_tensors  # time-major [L, Bt, ...]
+        L, bt, e = u_tm.shape
+        n = A.shape[-1]
+        delta = F.softplus(pre)
+        du = delta * u_tm
+        gy_tm = torch.zeros_like(u_tm) if gy is None else gy.transpose(0, 1).contiguous()
+        gdelta, gu = torch.empty_like(delta), torch.empty_like(u_tm)
+        gB, gC = torch.empty_like(B_tm), torch.empty_like(C_tm)
+        gA = torch.zeros_like(A)
+        g = gh_last.clone() if gh_last is not None else torch.zeros_like(kept[0])  # adjoint of the last state
+        g_buf = torch.empty_like(g)
+        dA_buf, hs_buf, G_buf, P_buf = (torch.empty(CHUNK, bt, e, n, dtype=u_tm.dtype, device=u_tm.device)
+                                        for _ in range(4))
         for c in range(len(kept) - 1, -1, -1):
             t0, t1 = c * CHUNK, min(L, (c + 1) * CHUNK)
-            with torch.enable_grad():
-                inputs = [x[:, t0:t1].detach().requires_grad_() for x in (u, dt)]
-                params = [x.detach().requires_grad_() for x in (dt_bias, A)]
-                bc = [x[:, t0:t1].detach().requires_grad_() for x in (B, C)]
-                d_ = D.detach().requires_grad_()
-                h_start = kept[c].detach().requires_grad_()
-                y_c, h_c = scan_reference(inputs[0], inputs[1], params[0], params[1], bc[0], bc[1], d_, h_start)
-                g = torch.autograd.grad(
-                    (y_c, h_c), (*inputs, *params, *bc, d_, h_start), (gy[:, t0:t1], gh), allow_unused=True
-                )
-            grads[0][:, t0:t1] = g[0]
-            grads[1][:, t0:t1] = g[1]
-            grads[2] += g[2]
-            grads[3] += g[3]
-            grads[4][:, t0:t1] = g[4]
-            grads[5][:, t0:t1] = g[5]
-            grads[6] += g[6]
-            gh = g[7]
-        return (*grads, gh)
+            k = t1 - t0
+            h_start = kept[c]
+            dA, hs = _chunk_states(delta, du, A, B_tm, h_start, t0, t1, dA_buf, hs_buf)
+            G, P = G_buf[:k], P_buf[:k]
+            # adjoint of h_t: G_t = C_t gy_t + exp(Delta_{t+1} A) G_{t+1}; g is the part from the later tokens
+            torch.mul(gy_tm[t0:t1, :, :, None], C_tm[t0:t1, :, None, :], out=G)
+            for i in range(k - 1, -1, -1):
+                G[i].add_(g)
+                g = torch.mul(G[i], dA[i], out=P[i])
+            g = g_buf.copy_(g)  # adjoint of the state before the chunk
+            P[0].mul_(h_start)  # P_t = G_t exp(Delta_t A) h_{t-1} = dL/d(Delta_t A_en)
+            P[1:].mul_(hs[: k - 1])
+            gdelta_c = (P * A).sum(-1)  # [k, Bt, E]
+            gA += (P * delta[t0:t1, :, :, None]).sum((0, 1))
+            GB = torch.matmul(G, B_tm[t0:t1, :, :, None]).squeeze(-1)  # sum_n G_t B_t
+            gdelta[t0:t1] = torch.addcmul(gdelta_c, u_tm[t0:t1], GB)
+            gu[t0:t1] = torch.addcmul(gy_tm[t0:t1] * D, delta[t0:t1], GB)
+            torch.matmul(du[t0:t1, :, None, :], G, out=gB[t0:t1, :, None, :])
+            torch.matmul(gy_tm[t0:t1, :, None, :], hs, out=gC[t0:t1, :, None, :])
+        gdt = torch.ops.aten.softplus_backward(gdelta, pre, 1.0, 20.0)
+        gbias = gdt.sum((0, 1))
+        gD = (gy_tm * u_tm).sum((0, 1))
+        return (gu.transpose(0, 1), gdt.transpose(0, 1), gbias, gA, gB.transpose(0, 1), gC.transpose(0, 1), gD,
+                g.clone())
 
 
 # ----------------------------------------------------------------------------------------------
