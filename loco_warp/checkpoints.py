@@ -176,7 +176,6 @@ def restore_curriculum(env, state: dict) -> None:
         rows = rows.to(env.device, torch.long).reshape(-1)
         idx = torch.arange(env.num_envs, device=env.device) % rows.numel()
         env.tile_row = rows[idx].clamp(0, env.terrain.num_rows - 1)
-    # Same steps as the end of LocoEnv.__init__: a fresh episode everywhere (episode lengths are 0, so the
-    # terrain curriculum does not promote or demote anyone here; the obstacle density follows the restored ramp).
-    env._reset_envs(torch.ones(env.num_envs, dtype=torch.bool, device=env.device))
-    env._obs = env._compute_observations()
+    # Episode lengths are 0 here, so the terrain curriculum does not promote or demote anyone on this restart;
+    # the obstacle density follows the restored ramp.
+    env.restart_all_episodes()

@@ -127,7 +127,12 @@ class LocoEnv(VecEnv):
         self._course_hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=dev)
         self.extras: dict = {"log": {}}
         self.faults = FaultInjector(cfg.faults, n, dev, self.gen)  # off unless env.faults.* is set
-        self._reset_envs(torch.ones(n, dtype=torch.bool, device=dev))
+        self.restart_all_episodes()
+
+    def restart_all_episodes(self) -> None:
+        """A fresh episode in every env (spawn, obstacles, randomized physics) and new observations, e.g. after
+        the curriculum was changed from outside (:func:`loco_warp.checkpoints.restore_curriculum`)."""
+        self._reset_envs(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         self._obs = self._compute_observations()
 
     # ------------------------------------------------------------------------------------------
