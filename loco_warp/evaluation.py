@@ -195,7 +195,7 @@ def markdown_table(rows: Iterable[dict], label_cols: dict[str, str], rate_pm: bo
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" if i < len(label_cols) else "---:"
                                                              for i in range(len(head))) + "|"]
     for row in rows:
-        cells = [str(row[c]) for c in label_cols]
+        cells = [str(row.get(c, "?")) for c in label_cols]
         cells += [_fmt(row["summary"].get(k), k, rate_pm or k not in RATES) for k in TABLE_COLUMNS]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -208,7 +208,8 @@ def evaluation_markdown(report: dict) -> str:
            f"{meta.get('policy_output', 'deterministic')} policy)",
            "", "Per run (± = std over episodes; collisions over the episodes that met an obstacle):", ""]
     labels = {"task": "task", "policy": "policy", "train_task": "trained on"}
-    out.append(markdown_table(report["runs"], {**labels, "run": "run", "episodes": "episodes"}, rate_pm=False))
+    out.append(markdown_table(report["runs"], {**labels, "run": "run", "episodes": "episodes",
+                                               "reward_preset": "return under"}, rate_pm=False))
     if any(a["num_runs"] > 1 for a in report["aggregate"]):
         out += ["", "Over runs (mean ± std of the per-run means):", ""]
         out.append(markdown_table(report["aggregate"], {**labels, "num_runs": "runs"}, rate_pm=True))

@@ -112,6 +112,11 @@ def main() -> None:
 
                 torch.manual_seed(env_cfg.seed)  # the action samples, reproducible per run
                 policy = StochasticPolicy(policy)
+            train_preset = ((run_cfg or {}).get("env") or {}).get("reward_preset")
+            if train_preset and train_preset != env_cfg.reward_preset:
+                print(f"note: {path} was trained with reward preset '{train_preset}'; its returns here are under "
+                      f"'{env_cfg.reward_preset}' (--set env.reward_preset={train_preset} to use the training one)",
+                      file=sys.stderr)
             t0 = time.time()
             per_episode = run_episodes(env, policy, args.episodes)
             seconds = time.time() - t0
@@ -119,7 +124,8 @@ def main() -> None:
             runs.append({
                 "task": spec.name, "policy": train_cfg.policy, "train_task": src["train_task"],
                 "run": f"{run}/{os.path.basename(path)}", "checkpoint": os.path.abspath(path),
-                "iteration": ckpt.get("iter"), "episodes": args.episodes, "num_envs": env.num_envs,
+                "iteration": ckpt.get("iter"), "episodes": args.episodes, "reward_preset": env_cfg.reward_preset,
+                "train_reward_preset": train_preset, "num_envs": env.num_envs,
                 "control_dt": env.control_dt, "max_episode_length": env.max_episode_length,
                 "seconds": round(seconds, 2), "summary": summarize(per_episode, env.control_dt),
                 "per_episode": {k: v.tolist() for k, v in per_episode.items()},

@@ -247,6 +247,17 @@ def _check_run(run, episodes, num_envs):
     assert s["speed"]["mean"] == pytest.approx(speed.mean())
 
 
+def test_evaluate_names_the_reward_its_returns_are_under(seeds, tmp_path):
+    _, runs = seeds
+    r = run("evaluate.py", "--checkpoint", runs[0], "--episodes", "2", "--num_envs", "2", "--device", "cpu",
+            "--out", str(tmp_path), *FAST, "--set", "env.reward_preset=locotransformer")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "trained with reward preset 'learnable'" in r.stderr
+    (rr,) = json.loads((tmp_path / "eval.json").read_text())["runs"]
+    assert (rr["reward_preset"], rr["train_reward_preset"]) == ("locotransformer", "learnable")
+    assert "| return under |" in (tmp_path / "eval.md").read_text()
+
+
 def test_evaluate_two_seeds_exact_episodes_and_aggregate(seeds, tmp_path):
     _, runs = seeds
     r = run("evaluate.py", "--checkpoint", *runs, "--episodes", "6", "--num_envs", "4", "--device", "cpu",
@@ -258,6 +269,7 @@ def test_evaluate_two_seeds_exact_episodes_and_aggregate(seeds, tmp_path):
     for rr in report["runs"]:
         assert rr["task"] == "thin_obstacle" and rr["policy"] == "proprio_mlp"  # the training task by default
         _check_run(rr, 6, 4)
+        assert rr["reward_preset"] == rr["train_reward_preset"] == "learnable"
         assert f"{rr['summary']['return']['mean']:.2f} ± {rr['summary']['return']['std']:.2f}" in md
     (agg,) = report["aggregate"]
     assert agg["num_runs"] == 2
