@@ -33,7 +33,7 @@ from .config import EnvCfg
 from .faults import FaultInjector
 from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
 from .robot import RobotCfg
-from .sim import PARK_Z, Simulation
+from .sim import PARK_Z, SOLVER_LIMIT_BITS, Simulation
 
 PROPRIO_FRAME = 31
 """Values per proprioceptive frame: quat 4 + angular velocity 3 + joint positions 12 + action 12."""
@@ -101,6 +101,7 @@ class LocoEnv(VecEnv):
         self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)
         self.contact_start_x = torch.zeros(n, device=dev)
         self.nan_resets_total = torch.zeros((), dtype=torch.long, device=dev)  # bad envs reset, running (no sync)
+        self.solver_limit_steps = torch.zeros(n, device=dev)  # steps of the episode where the solver hit its limit
         self.depth_faults_total = torch.zeros((), dtype=torch.long, device=dev)  # frames with NaN/Inf depth
         self.obstacle_vel = torch.zeros(n, max(1, self.sim.num_obstacles), 2, device=dev)
         self.obstacle_active = torch.zeros(n, max(1, self.sim.num_obstacles), dtype=torch.bool, device=dev)
@@ -218,7 +219,11 @@ class LocoEnv(VecEnv):
     def _check_terminations(self) -> tuple[torch.Tensor, torch.Tensor]:
         tc = self.cfg.terminations
         q, qd = self.sim.joint_q, self.sim.joint_qd
-        bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | (self.sim.overflow != 0)
+        # Capacity overflows make the state suspect; the solver's iteration-limit bits do not (a walking policy
+        # met them in ~5% of its episodes, state finite and calm: they ended those episodes as "NaN" before).
+        overflow = self.sim.overflow
+        self.solver_limit_steps += ((overflow & SOLVER_LIMIT_BITS) != 0).float()
+        bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | ((overflow & ~SOLVER_LIMIT_BITS) != 0)
         bad |= (q.abs() > 1e4).any(dim=1) | (qd.abs() > 1e3).any(dim=1)  # positions [m], quat, joint angles [rad]
         quat = torch.nan_to_num(self.base_quat)
         up = quat_rotate(quat, self._world_up)
@@ -265,6 +270,8 @@ class LocoEnv(VecEnv):
         log["term_fall"] = (self.term_fall & dones).float().sum() / cnt
         log["term_stuck"] = (self.term_stuck & dones).float().sum() / cnt
         log["nan_resets"] = bad.float().sum()
+        # share of the episode's steps in which the solver stopped at its iteration limit
+        log["solver_iteration_limit"] = mean(self.solver_limit_steps / self.episode_length_buf.clamp(min=1))
         log["obstacle_density"] = torch.tensor(self.obstacle_density)
         # Per-env values at this step, ``[N]`` each; entries where ``done`` is set end an episode (play.py
         # aggregates these). Copies with a mask rather than boolean indexing: indexing would sync the host
@@ -354,6 +361,7 @@ class LocoEnv(VecEnv):
         for name in self.episode_sums:
             self.episode_sums[name] = torch.where(mask, zero, self.episode_sums[name])
         self.collisions = torch.where(mask, zero, self.collisions)
+        self.solver_limit_steps = torch.where(mask, zero, self.solver_limit_steps)
         self.contact_steps = torch.where(mask, torch.zeros_like(self.contact_steps), self.contact_steps)
         self.actions = torch.where(m, torch.zeros_like(self.actions), self.actions)
         self.action_hist = torch.where(m[:, :, None], torch.zeros_like(self.action_hist), self.action_hist)

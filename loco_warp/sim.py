@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco_warp
 import newton
 import numpy as np
 import torch
@@ -23,6 +24,12 @@ PARK_Z = -20.0
 """Height of parked (inactive) obstacles [m]; far below any terrain, static, so they never interact."""
 OBSTACLE_SOLMIX = 1.0e6
 """MuJoCo solmix of obstacle geoms (robot geoms: 1): contact solref/solimp are ~100% the obstacle's."""
+
+SOLVER_LIMIT_BITS = int(mujoco_warp.OverflowType.ITERATIONS | mujoco_warp.OverflowType.LS_ITERATIONS)
+"""Bits of the solver's overflow observable that say its Newton iterations or line search hit their iteration
+limit (mujoco_warp ``OverflowType.ITERATIONS`` / ``LS_ITERATIONS``): the step is less converged, the state is
+fine. Every other bit is a capacity overflow (contacts, constraints, broadphase, ...) after which the state may
+be garbage."""
 
 
 @wp.kernel(enable_backward=False)
@@ -215,6 +222,8 @@ class Simulation:
         self._torque_sq_wp = wp.zeros(n, dtype=wp.float32, device=device)
         self.torque_sq_integral = wp.to_torch(self._torque_sq_wp)
         self.overflow = wp.to_torch(self.observables.overflow).view(n)
+        """Per-world bitmask ``[N]`` (int32) of the last step: capacity overflows, and the solver's iteration-limit
+        bits (:data:`SOLVER_LIMIT_BITS`)."""
         self.force_matrix = wp.to_torch(self.contact_sensor.force_matrix).view(n, b, ncol, 3)
         shape_xf = wp.to_torch(model.shape_transform).view(-1, 7)
         shape_scale = wp.to_torch(model.shape_scale).view(-1, 3)

@@ -151,6 +151,36 @@ def test_forced_overflow_resets_those_envs(fenv):
         env.faults = saved
 
 
+def test_solver_iteration_limit_is_not_a_fault(fenv):
+    """mujoco_warp also sets bits when its Newton iterations or line search hit their limit (a walking policy
+    met that in ~5% of its episodes, with a finite, calm state): logged, but no reset."""
+    from loco_warp.sim import SOLVER_LIMIT_BITS
+
+    class LimitHit(FaultInjector):
+        def inject_state(self, sim):
+            super().inject_state(sim)
+            sim.overflow[[3, 11]] |= SOLVER_LIMIT_BITS
+
+    env = fenv
+    saved = env.faults
+    try:
+        env.faults = LimitHit(FaultCfg(), N, env.device, env.gen)
+        env.restart_all_episodes()
+        nan0 = int(env.nan_resets_total)
+        for t in range(1, 4):
+            _, rew, dones, extras = env.step(torch.zeros(N, 12))
+            assert not dones.any() and (env.episode_length_buf == t).all()
+            assert int(env.nan_resets_total) == nan0 and (rew[[3, 11]] != 0).all()
+        assert env.solver_limit_steps[[3, 11]].tolist() == [3.0, 3.0]
+        env.episode_length_buf[:] = env.max_episode_length - 1  # time-out now: the episodes are logged
+        _, _, dones, extras = env.step(torch.zeros(N, 12))
+        assert dones.all() and int(extras["log"]["nan_resets"]) == 0
+        # 2 of N episodes hit the limit in 4 of their max_episode_length steps
+        assert float(extras["log"]["solver_iteration_limit"]) == pytest.approx(2 / N * 4 / env.max_episode_length)
+    finally:
+        env.faults = saved
+
+
 def test_ppo_keeps_updating_with_faults_on(fenv):
     from loco_warp.runner import make_runner
     from loco_warp.train_cfg import TrainCfg
