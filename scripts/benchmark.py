@@ -2,6 +2,9 @@
 
     python scripts/benchmark.py --task thin_obstacle --num_envs 4096 [--policy mamba] [--steps 50]
 
+Defaults are sized for the device: 1024 envs, 50 steps, 2 PPO iterations on a GPU; 64 envs, 10 steps, 1
+iteration on a CPU (about 2 minutes on 2 cores). Prints each measurement as it starts.
+
 Measures, in one run on one device: (1) physics alone, (2) physics + depth rendering (the simulator's ceiling),
 (3) the rollout policy step alone (PPO's act: actor sample + value, num_envs envs, carried state), (4) the full
 env step with the deterministic policy, (5) the PPO update alone (all epochs and mini-batches over one rollout),
@@ -22,7 +25,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch
 import warp as wp
 
-from loco_warp.cli import make_parser, positive_int, run_main
+from loco_warp.cli import UserError, make_parser, positive_int, run_main
+from loco_warp.env import resolve_device
 from loco_warp.runner import build_configs, make_env, make_runner
 
 _KEYS = {"physics": "physics", "physics+depth": "physics_depth", "rollout policy step": "rollout_policy_step",
@@ -35,7 +39,9 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def _rate(fn, steps: int, n: int, device: str) -> tuple[float, float]:
+def _rate(fn, steps: int, n: int, device: str, what: str = "") -> tuple[float, float]:
+    if what:
+        print(f"measuring {what}...", flush=True)
     fn()  # warm-up (JIT, graph capture, allocator)
     _sync(device)
     t0 = time.perf_counter()
@@ -49,13 +55,21 @@ def _rate(fn, steps: int, n: int, device: str) -> tuple[float, float]:
 def main() -> None:
     p = make_parser(__doc__)
     p.add_argument("--policy", default="mamba")
-    p.add_argument("--steps", type=positive_int, default=50, help="timed control steps per measurement")
-    p.add_argument("--iterations", type=positive_int, default=2, help="timed PPO iterations")
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="timed control steps per measurement (default 50 GPU, 10 CPU)")
+    p.add_argument("--iterations", type=positive_int, default=None, help="timed PPO iterations (default 2 GPU, 1 CPU)")
     p.add_argument("--skip_ppo", action="store_true", help="skip the PPO-iteration measurement")
     p.add_argument("--profile", action="store_true", help="print the top kernels of one env step + policy")
     args = p.parse_args()
-    if args.num_envs is None:
-        args.num_envs = 1024
+    try:
+        on_cpu = resolve_device(args.device) == "cpu"
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    args.num_envs = args.num_envs or (64 if on_cpu else 1024)
+    args.steps = args.steps or (10 if on_cpu else 50)
+    args.iterations = args.iterations or (1 if on_cpu else 2)
+    print(f"benchmark: {args.task}, {args.num_envs} envs, {args.steps} steps per measurement, "
+          f"{args.iterations} PPO iteration(s); building the env...", flush=True)
     _, env_cfg, train_cfg = build_configs(args)
     t0 = time.perf_counter()
     env = make_env(env_cfg)
@@ -63,8 +77,8 @@ def main() -> None:
     dev, n, sim = env.device, env.num_envs, env.sim
     name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
     rows = {}
-    rows["physics"] = _rate(sim.step, args.steps, n, dev)
-    rows["physics+depth"] = _rate(lambda: (sim.step(), sim.render_depth()), args.steps, n, dev)
+    rows["physics"] = _rate(sim.step, args.steps, n, dev, "physics")
+    rows["physics+depth"] = _rate(lambda: (sim.step(), sim.render_depth()), args.steps, n, dev, "physics+depth")
     runner, _ = make_runner(env, train_cfg, log_dir=None)
     policy = runner.get_inference_policy(dev)
     state = {"obs": env.get_observations()}
@@ -80,9 +94,9 @@ def main() -> None:
             runner.alg.act(state["obs"])
 
     runner.alg.train_mode()
-    rows["rollout policy step"] = _rate(act, args.steps, n, dev)
+    rows["rollout policy step"] = _rate(act, args.steps, n, dev, "rollout policy step")
     runner.alg.eval_mode()
-    rows["env step + policy"] = _rate(env_step, args.steps, n, dev)
+    rows["env step + policy"] = _rate(env_step, args.steps, n, dev, "env step + policy")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
@@ -93,6 +107,7 @@ def main() -> None:
         print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=20, max_name_column_width=60))
     if not args.skip_ppo:
         runner.alg.train_mode()
+        print(f"measuring PPO iterations (1 warm-up + {args.iterations})...", flush=True)
         runner.learn(1)  # warm-up
         _sync(dev)
         t0 = time.perf_counter()
