@@ -131,7 +131,7 @@ class LocoEnv(VecEnv):
         self.restart_all_episodes()
 
     def restart_all_episodes(self) -> None:
-        """A fresh episode in every env (spawn, obstacles, randomized physics) and new observations, e.g. after
+        """A fresh episode in every env (what `_reset_envs` does to a done env) and new observations, e.g. after
         the curriculum was changed from outside (:func:`loco_warp.checkpoints.restore_curriculum`)."""
         self._reset_envs(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         self._obs = self._compute_observations()
