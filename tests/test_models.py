@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone, MambaLayer
-from loco_warp.models.scan import ChunkedScan, WarpScan, scan_reference
+from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference
 
 
 def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
@@ -23,8 +23,9 @@ def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
     return [u, dt, bias, A, B, C, f(E), f(bt, E, N)]
 
 
-@pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply], ids=["chunked", "warp"])
-@pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65)])
+@pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply, WarpTiledScan.apply],
+                         ids=["chunked", "warp", "warp_tiled"])
+@pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65), (0.0, 1)])
 def test_fast_scans_match_float64_reference(impl, bias_shift, L):
     ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=bias_shift)]
     y, h = scan_reference(*ref)
@@ -55,7 +56,7 @@ def test_shifted_causal_conv_equals_conv1d(L):
         assert (a - b).abs().max() < 1e-12
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "warp"])
+@pytest.mark.parametrize("scan_impl", ["chunked", "warp", "warp_tiled"])
 def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
     torch.manual_seed(0)
     net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)
@@ -215,7 +216,8 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
-def test_cuda_warp_scan_matches_reference(monkeypatch):
+@pytest.mark.parametrize("impl", [WarpScan.apply, WarpTiledScan.apply], ids=["warp", "warp_tiled"])
+def test_cuda_warp_scan_matches_reference(monkeypatch, impl):
     # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     ref = [x.requires_grad_() for x in _scan_inputs(bt=5, L=130, E=64, bias_shift=1.0)]
@@ -223,7 +225,7 @@ def test_cuda_warp_scan_matches_reference(monkeypatch):
     gy, gh = torch.randn_like(y), torch.randn_like(h)
     g_ref = torch.autograd.grad((y, h), ref, (gy, gh))
     xs = [x.detach().float().cuda().requires_grad_() for x in ref]
-    y2, h2 = WarpScan.apply(*xs)
+    y2, h2 = impl(*xs)
     g2 = torch.autograd.grad((y2, h2), xs, (gy.float().cuda(), gh.float().cuda()))
     assert (y2.double().cpu() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
     for a, b in zip(g2, g_ref, strict=True):

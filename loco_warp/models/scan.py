@@ -273,6 +273,117 @@ def _scan_bwd_chunk_kernel(
     gbias_part[b, e] += gbias_acc
 
 
+SUB = wp.constant(4)
+"""Tokens whose states the tiled backward keeps in registers at once (a sub-chunk of a CHUNK)."""
+_sub_states = wp.types.matrix(shape=(5, N_STATE), dtype=wp.float32)  # SUB + 1 rows: the state before, then SUB
+_vec_bc = wp.types.vector(length=2 * N_STATE, dtype=wp.float32)
+
+
+@wp.func
+def _advance(h: _vec, a: _vec, d: float, x: float, Bm: wp.array3d[wp.float32], b: int, t: int):
+    """One token of the state recursion: ``exp(d a) * h + d x B_t``."""
+    out = _vec()
+    for n in range(N_STATE):
+        out[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+    return out
+
+
+@wp.kernel(enable_backward=False)
+def _scan_bwd_tiled_kernel(
+    u: wp.array3d[wp.float32],
+    dt: wp.array3d[wp.float32],
+    dt_bias: wp.array[wp.float32],
+    A: wp.array2d[wp.float32],
+    Bm: wp.array3d[wp.float32],
+    Cm: wp.array3d[wp.float32],
+    D: wp.array[wp.float32],
+    h_ck: wp.array4d[wp.float32],
+    gy: wp.array3d[wp.float32],
+    chunk: int,
+    gh: wp.array3d[wp.float32],
+    gu: wp.array3d[wp.float32],
+    gdt: wp.array3d[wp.float32],
+    gBC: wp.array2d[_vec_bc],
+    gA_part: wp.array3d[wp.float32],
+    gD_part: wp.array2d[wp.float32],
+    gbias_part: wp.array2d[wp.float32],
+):
+    """The whole backward sweep in one launch: one block per batch row, one thread per channel (block_dim = E).
+
+    Per chunk (last first) and per sub-chunk of SUB tokens (last first), each thread recomputes its state from
+    the chunk's checkpoint up to the sub-chunk and keeps the sub-chunk's SUB states in registers, then runs the
+    state adjoint back through them. dB_t and dC_t (sums over channels) are block reductions, one per token,
+    written as ``gBC[b, t] = (dB_t, dC_t)``: no per-channel ``[Bt, L, E, N]`` terms go through memory. ``gh``
+    holds the adjoint of the last state on entry and that of ``h0`` on exit."""
+    b, e = wp.tid()
+    L = u.shape[1]
+    a = _vec()
+    g = _vec()
+    ga = _vec()
+    for n in range(N_STATE):
+        a[n] = A[e, n]
+        g[n] = gh[b, e, n]
+    bias = dt_bias[e]
+    d_skip = D[e]
+    gd_acc = float(0.0)
+    gbias_acc = float(0.0)
+    n_chunks = (L + chunk - 1) // chunk
+    for cc in range(n_chunks):
+        c = n_chunks - 1 - cc
+        t0 = c * chunk
+        t1 = wp.min(L, t0 + chunk)
+        n_sub = (t1 - t0 + SUB - 1) // SUB
+        for ss in range(n_sub):
+            s0 = t0 + (n_sub - 1 - ss) * SUB
+            h = _vec()
+            for n in range(N_STATE):
+                h[n] = h_ck[b, c, e, n]
+            for t in range(t0, s0):
+                h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], Bm, b, t)
+            H = _sub_states()  # H[0]: the state before the sub-chunk, H[i + 1]: after its token i
+            for n in range(N_STATE):
+                H[0, n] = h[n]
+            for i in range(SUB):
+                t = s0 + i
+                if t < t1:
+                    h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], Bm, b, t)
+                    for n in range(N_STATE):
+                        H[i + 1, n] = h[n]
+            for ii in range(SUB):
+                i = SUB - 1 - ii
+                t = s0 + i
+                if t < t1:  # the same for every thread of the block: the block reduction below is reached by all
+                    x = u[b, t, e]
+                    pre = dt[b, t, e] + bias
+                    d = _softplus(pre)
+                    g_y = gy[b, t, e]
+                    gd_acc += g_y * x
+                    gx = g_y * d_skip
+                    gdelta = float(0.0)
+                    v = _vec_bc()
+                    for n in range(N_STATE):
+                        h_prev = H[i, n]
+                        b_n = Bm[b, t, n]
+                        g_h = g[n] + g_y * Cm[b, t, n]
+                        da = wp.exp(d * a[n])
+                        v[n] = g_h * d * x  # this channel's term of dB_t
+                        v[N_STATE + n] = g_y * H[i + 1, n]  # and of dC_t
+                        gdelta += g_h * (a[n] * da * h_prev + x * b_n)
+                        gx += g_h * d * b_n
+                        ga[n] += g_h * da * d * h_prev
+                        g[n] = g_h * da
+                    wp.tile_store(gBC[b], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(t,))
+                    g_pre = gdelta / (1.0 + wp.exp(-pre))
+                    gdt[b, t, e] = g_pre
+                    gbias_acc += g_pre
+                    gu[b, t, e] = gx
+    for n in range(N_STATE):
+        gh[b, e, n] = g[n]
+        gA_part[b, e, n] = ga[n]
+    gD_part[b, e] = gd_acc
+    gbias_part[b, e] = gbias_acc
+
+
 def _launch(kernel, dim, inputs, device):
     with wp.ScopedDevice(device):
         stream = wp.stream_from_torch(torch.cuda.current_stream()) if device.startswith("cuda") else None
@@ -281,6 +392,21 @@ def _launch(kernel, dim, inputs, device):
                 wp.launch(kernel, dim=dim, inputs=inputs)
         else:
             wp.launch(kernel, dim=dim, inputs=inputs)
+
+
+def _launch_tiled(kernel, blocks: int, block_dim: int, inputs, device):
+    """``wp.launch_tiled`` on torch's current stream; on the Warp CPU device the block's threads run as
+    cooperative fibers (``warp.config.enable_cpu_blocks``, switched on for this launch only)."""
+    with wp.ScopedDevice(device):
+        if device.startswith("cuda"):
+            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+                wp.launch_tiled(kernel, dim=[blocks], inputs=inputs, block_dim=block_dim)
+            return
+        old, wp.config.enable_cpu_blocks = wp.config.enable_cpu_blocks, True
+        try:
+            wp.launch_tiled(kernel, dim=[blocks], inputs=inputs, block_dim=block_dim)
+        finally:
+            wp.config.enable_cpu_blocks = old
 
 
 def _warp_device(t: torch.Tensor) -> str:
@@ -337,13 +463,39 @@ class WarpScan(torch.autograd.Function):
         return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
 
 
+class WarpTiledScan(WarpScan):
+    """WarpScan with the backward in one tiled launch (:func:`_scan_bwd_tiled_kernel`): a block of E threads
+    per batch row reduces dB and dC over channels per token, so nothing of size ``[Bt, L, E, N]`` (nor a chunk of
+    it) goes through memory and no torch op runs per chunk. Needs E <= 1024 (one thread per channel)."""
+
+    @staticmethod
+    def backward(ctx, gy, gh_last):
+        u, dt, dt_bias, A, B, C, D, h_ck = ctx.saved_tensors
+        bt, L, e = u.shape
+        gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
+        gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
+              else gh_last.detach().contiguous().float().clone())
+        gu, gdt = torch.empty_like(u), torch.empty_like(dt)
+        gBC = torch.empty(bt, L, 2 * N_STATE, device=u.device)
+        gA_part = torch.empty(bt, e, N_STATE, device=u.device)
+        gD_part, gbias_part = torch.empty(bt, e, device=u.device), torch.empty(bt, e, device=u.device)
+        ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy)]
+        outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
+                *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part))]
+        _launch_tiled(_scan_bwd_tiled_kernel, bt, e, [*ins, CHUNK, *outs], _warp_device(u))
+        gB, gC = gBC.split(N_STATE, dim=-1)
+        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
+
+
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto"):
-    """Dispatch: ``impl`` in {"auto", "warp", "chunked", "reference"}."""
+    """Dispatch: ``impl`` in {"auto", "warp", "warp_tiled", "chunked", "reference"}."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "warp":
         return WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+    if impl == "warp_tiled":
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "chunked":
         return ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "reference":
