@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone, MambaLayer
-from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference
+from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference, selective_scan
 
 
 def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
@@ -37,6 +37,26 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
     assert (y2.double() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
     assert (h2.double() - h).abs().max() <= 1e-4 * max(1.0, h.abs().max().item())
     g2 = torch.autograd.grad((y2, h2), xs, (gy.float(), gh.float()))
+    for a, b in zip(g2, g_ref, strict=True):
+        assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+
+
+@pytest.mark.parametrize("impl", ["chunked", "warp", "warp_tiled"])
+@pytest.mark.parametrize("L", [37, 1])
+def test_gated_scan_matches_float64_reference(impl, L):
+    """selective_scan(..., z=z) = y * SiLU(z) with its gradients, z a strided view (half of in_proj's output);
+    warp_tiled fuses the gate into its kernels."""
+    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0)]
+    zz = torch.randn(3, L, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1)).requires_grad_()
+    y, h = scan_reference(*ref)
+    out = y * torch.nn.functional.silu(zz[..., 8:])
+    g_out, gh = torch.randn_like(out), torch.randn_like(h)
+    g_ref = torch.autograd.grad((out, h), [*ref, zz], (g_out, gh))
+    xs = [x.detach().float().requires_grad_() for x in ref]
+    z32 = zz.detach().float().requires_grad_()
+    out2, h2 = selective_scan(*xs, impl=impl, z=z32[..., 8:])
+    assert (out2.double() - out).abs().max() <= 1e-4 * max(1.0, out.abs().max().item())
+    g2 = torch.autograd.grad((out2, h2), [*xs, z32], (g_out.float(), gh.float()))
     for a, b in zip(g2, g_ref, strict=True):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 

@@ -73,11 +73,11 @@ class MambaLayer(nn.Module):
         dt = self.dt_proj(dt)
         A = -torch.exp(self.A_log.float())
         # The scan runs in fp32 whatever autocast made of its inputs (bf16 cannot hold the state's decay).
-        y, new_ssm = selective_scan(
+        gated, new_ssm = selective_scan(  # y * SiLU(z)
             *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
-            C.float().contiguous(), self.D, ssm.float(), impl=self.scan_impl,
+            C.float().contiguous(), self.D, ssm.float(), impl=self.scan_impl, z=z,
         )
-        out = self.out_proj(y * F.silu(z))
+        out = self.out_proj(gated)
         return self.norm(out + h), new_ssm, new_conv
 
 

@@ -191,6 +191,50 @@ def _scan_fwd_kernel(
 
 
 @wp.kernel(enable_backward=False)
+def _scan_fwd_gated_kernel(
+    u: wp.array3d[wp.float32],
+    dt: wp.array3d[wp.float32],
+    dt_bias: wp.array[wp.float32],
+    A: wp.array2d[wp.float32],
+    Bm: wp.array3d[wp.float32],
+    Cm: wp.array3d[wp.float32],
+    D: wp.array[wp.float32],
+    h0: wp.array3d[wp.float32],
+    z: wp.array3d[wp.float32],
+    chunk: int,
+    save: int,
+    out: wp.array3d[wp.float32],
+    h_ck: wp.array4d[wp.float32],
+    h_last: wp.array3d[wp.float32],
+):
+    """:func:`_scan_fwd_kernel` with the gate fused: ``out = y * SiLU(z)`` (z may be a strided view)."""
+    b, e = wp.tid()
+    L = u.shape[1]
+    h = _vec()
+    a = _vec()
+    for n in range(N_STATE):
+        h[n] = h0[b, e, n]
+        a[n] = A[e, n]
+    bias = dt_bias[e]
+    d_skip = D[e]
+    for t in range(L):
+        if save != 0 and t % chunk == 0:
+            for n in range(N_STATE):
+                h_ck[b, t // chunk, e, n] = h[n]
+        x = u[b, t, e]
+        d = _softplus(dt[b, t, e] + bias)
+        acc = float(0.0)
+        for n in range(N_STATE):
+            hn = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+            h[n] = hn
+            acc += hn * Cm[b, t, n]
+        zz = z[b, t, e]
+        out[b, t, e] = (acc + d_skip * x) * zz / (1.0 + wp.exp(-zz))
+    for n in range(N_STATE):
+        h_last[b, e, n] = h[n]
+
+
+@wp.kernel(enable_backward=False)
 def _scan_bwd_chunk_kernel(
     u: wp.array3d[wp.float32],
     dt: wp.array3d[wp.float32],
@@ -299,6 +343,8 @@ def _scan_bwd_tiled_kernel(
     D: wp.array[wp.float32],
     h_ck: wp.array4d[wp.float32],
     gy: wp.array3d[wp.float32],
+    z: wp.array3d[wp.float32],
+    gated: int,
     chunk: int,
     gh: wp.array3d[wp.float32],
     gu: wp.array3d[wp.float32],
@@ -307,6 +353,7 @@ def _scan_bwd_tiled_kernel(
     gA_part: wp.array3d[wp.float32],
     gD_part: wp.array2d[wp.float32],
     gbias_part: wp.array2d[wp.float32],
+    gz: wp.array3d[wp.float32],
 ):
     """The whole backward sweep in one launch: one block per batch row, one thread per channel (block_dim = E).
 
@@ -314,7 +361,8 @@ def _scan_bwd_tiled_kernel(
     the chunk's checkpoint up to the sub-chunk and keeps the sub-chunk's SUB states in registers, then runs the
     state adjoint back through them. dB_t and dC_t (sums over channels) are block reductions, one per token,
     written as ``gBC[b, t] = (dB_t, dC_t)``: no per-channel ``[Bt, L, E, N]`` terms go through memory. ``gh``
-    holds the adjoint of the last state on entry and that of ``h0`` on exit."""
+    holds the adjoint of the last state on entry and that of ``h0`` on exit. ``gated``: ``gy`` is the gradient
+    of ``y * SiLU(z)``; y is recomputed from the states and ``gz`` written."""
     b, e = wp.tid()
     L = u.shape[1]
     a = _vec()
@@ -357,6 +405,14 @@ def _scan_bwd_tiled_kernel(
                     pre = dt[b, t, e] + bias
                     d = _softplus(pre)
                     g_y = gy[b, t, e]
+                    if gated != 0:  # out = y SiLU(z): dL/dy = g SiLU(z), dL/dz = g y SiLU'(z)
+                        y_t = d_skip * x
+                        for n in range(N_STATE):
+                            y_t += Cm[b, t, n] * H[i + 1, n]
+                        zz = z[b, t, e]
+                        sg = 1.0 / (1.0 + wp.exp(-zz))
+                        gz[b, t, e] = g_y * y_t * sg * (1.0 + zz * (1.0 - sg))
+                        g_y = g_y * zz * sg
                     gd_acc += g_y * x
                     gx = g_y * d_skip
                     gdelta = float(0.0)
@@ -463,14 +519,40 @@ class WarpScan(torch.autograd.Function):
         return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
 
 
-class WarpTiledScan(WarpScan):
-    """WarpScan with the backward in one tiled launch (:func:`_scan_bwd_tiled_kernel`): a block of E threads
+class WarpTiledScan(torch.autograd.Function):
+    """Fused Warp scan whose backward is one tiled launch (:func:`_scan_bwd_tiled_kernel`): a block of E threads
     per batch row reduces dB and dC over channels per token, so nothing of size ``[Bt, L, E, N]`` (nor a chunk of
-    it) goes through memory and no torch op runs per chunk. Needs E <= 1024 (one thread per channel)."""
+    it) goes through memory and no torch op runs per chunk. Needs E <= 1024 (one thread per channel).
+
+    With ``z [Bt, L, E]`` (may be a strided view) the Mamba gate is fused too: it returns ``y * SiLU(z)`` and
+    never stores y, SiLU(z) or their product; the backward recomputes y from the states."""
+
+    @staticmethod
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None):
+        wp.init()
+        bt, L, e = u.shape
+        dev = _warp_device(u)
+        tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
+        zf = None if z is None else z.detach().float()
+        n_chunks = (L + CHUNK - 1) // CHUNK
+        save = bool(ctx.needs_input_grad and any(ctx.needs_input_grad))
+        out = torch.empty(bt, L, e, device=u.device)
+        h_last = torch.empty(bt, e, N_STATE, device=u.device)
+        h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
+        ins = [wp.from_torch(x) for x in tensors]
+        outs = [CHUNK, int(save), wp.from_torch(out), wp.from_torch(h_ck), wp.from_torch(h_last)]
+        if zf is None:
+            _launch(_scan_fwd_kernel, (bt, e), [*ins, *outs], dev)
+        else:
+            _launch(_scan_fwd_gated_kernel, (bt, e), [*ins, wp.from_torch(zf), *outs], dev)
+        if save:
+            ctx.gated = zf is not None
+            ctx.save_for_backward(*tensors[:7], h_ck, *([zf] if zf is not None else []))
+        return out, h_last
 
     @staticmethod
     def backward(ctx, gy, gh_last):
-        u, dt, dt_bias, A, B, C, D, h_ck = ctx.saved_tensors
+        u, dt, dt_bias, A, B, C, D, h_ck, *zs = ctx.saved_tensors
         bt, L, e = u.shape
         gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
         gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
@@ -479,25 +561,31 @@ class WarpTiledScan(WarpScan):
         gBC = torch.empty(bt, L, 2 * N_STATE, device=u.device)
         gA_part = torch.empty(bt, e, N_STATE, device=u.device)
         gD_part, gbias_part = torch.empty(bt, e, device=u.device), torch.empty(bt, e, device=u.device)
-        ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy)]
+        z = zs[0] if ctx.gated else gy  # gy: a placeholder the kernel does not read
+        gz = torch.empty_like(u) if ctx.gated else gu
+        ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy, z)]
         outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
-                *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part))]
-        _launch_tiled(_scan_bwd_tiled_kernel, bt, e, [*ins, CHUNK, *outs], _warp_device(u))
+                *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part, gz))]
+        _launch_tiled(_scan_bwd_tiled_kernel, bt, e, [*ins, int(ctx.gated), CHUNK, *outs], _warp_device(u))
         gB, gC = gBC.split(N_STATE, dim=-1)
-        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
+        return (gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh,
+                gz if ctx.gated else None)
 
 
-def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto"):
-    """Dispatch: ``impl`` in {"auto", "warp", "warp_tiled", "chunked", "reference"}."""
+def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None):
+    """Dispatch: ``impl`` in {"auto", "warp", "warp_tiled", "chunked", "reference"}. With ``z [Bt, L, E]`` the
+    output is the gated ``y * SiLU(z)`` (fused into the kernels by "warp_tiled", in torch otherwise)."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
-    if impl == "warp":
-        return WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
     if impl == "warp_tiled":
-        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0)
-    if impl == "chunked":
-        return ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
-    if impl == "reference":
-        return scan_reference(u, dt, dt_bias, A, B, C, D, h0)
-    raise ValueError(f"unknown scan implementation '{impl}'")
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z)
+    if impl == "warp":
+        y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+    elif impl == "chunked":
+        y, h = ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+    elif impl == "reference":
+        y, h = scan_reference(u, dt, dt_bias, A, B, C, D, h0)
+    else:
+        raise ValueError(f"unknown scan implementation '{impl}'")
+    return (y if z is None else y * F.silu(z)), h
