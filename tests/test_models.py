@@ -24,7 +24,7 @@ def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
 
 
 @pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply, WarpTiledScan.apply],
-                         ids=["chunked", "warp", "warp_tiled"])
+                         ids=["chunked", "warp", "fused"])
 @pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65), (0.0, 1)])
 def test_fast_scans_match_float64_reference(impl, bias_shift, L):
     ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=bias_shift)]
@@ -41,11 +41,11 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
-@pytest.mark.parametrize("impl", ["chunked", "warp", "warp_tiled"])
+@pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 1])
 def test_gated_scan_matches_float64_reference(impl, L):
     """selective_scan(..., z=z) = y * SiLU(z) with its gradients, z a strided view (half of in_proj's output);
-    warp_tiled fuses the gate into its kernels."""
+    fused fuses the gate into its kernels."""
     ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0)]
     zz = torch.randn(3, L, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(1)).requires_grad_()
     y, h = scan_reference(*ref)
@@ -76,7 +76,28 @@ def test_shifted_causal_conv_equals_conv1d(L):
         assert (a - b).abs().max() < 1e-12
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "warp", "warp_tiled"])
+@pytest.mark.parametrize("L", [1, 2, 9])
+def test_warp_causal_conv_equals_conv1d(L):
+    """The fused Warp conv + SiLU (scan_impl="fused") against the float64 conv1d path: values, new conv state
+    and the gradients of input (a strided view), carried state, weight and bias, new-state gradient included."""
+    from loco_warp.models.causal_conv import WarpCausalConv
+
+    torch.manual_seed(0)
+    layer = MambaLayer(8).double()
+    proj = torch.randn(3, L, 2 * layer.d_inner, dtype=torch.float64, requires_grad=True)
+    conv = torch.randn(3, layer.d_inner, layer.d_conv - 1, dtype=torch.float64, requires_grad=True)
+    ref, ref_state = layer.causal_conv(proj[..., : layer.d_inner], conv, shifted=False)
+    g, g_state = torch.randn_like(ref), torch.randn_like(ref_state)
+    params = [proj, conv, layer.conv_weight, layer.conv_bias]
+    g_ref = torch.autograd.grad((ref, ref_state), params, (g, g_state))
+    p32 = [t.detach().float().requires_grad_() for t in params]
+    out, state = WarpCausalConv.apply(p32[0][..., : layer.d_inner], *p32[1:])
+    assert (out.double() - ref).abs().max() < 1e-5 and (state.double() - ref_state).abs().max() < 1e-6
+    for a, b in zip(torch.autograd.grad((out, state), p32, (g.float(), g_state.float())), g_ref, strict=True):
+        assert (a.double() - b).abs().max() < 1e-5 * max(1.0, b.abs().max().item())
+
+
+@pytest.mark.parametrize("scan_impl", ["chunked", "warp", "fused"])
 def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
     torch.manual_seed(0)
     net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)
@@ -94,6 +115,24 @@ def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
     (gx_full,) = torch.autograd.grad(y_full, x, g)
     (gx_steps,) = torch.autograd.grad(y_steps, x, g)
     assert (gx_full - gx_steps).abs().max() < 1e-5
+
+
+def test_fused_layers_equal_the_torch_layers():
+    """scan_impl="fused" (Warp conv + SiLU, tiled scan with the gate) computes the same Mamba layers as the
+    plain torch path: outputs, carried states and every parameter's gradient."""
+    torch.manual_seed(0)
+    ref = MambaBackbone(16, num_layers=2, scan_impl="reference")
+    fused = MambaBackbone(16, num_layers=2, scan_impl="fused")
+    fused.load_state_dict(ref.state_dict())
+    x = torch.randn(3, 21, 16)
+    state = tuple(torch.randn_like(s) for s in ref.zero_state(3, "cpu"))
+    outs = [net(x, state) for net in (ref, fused)]
+    assert (outs[0][0] - outs[1][0]).abs().max() < 1e-5
+    assert all((a - b).abs().max() < 1e-5 for a, b in zip(outs[0][1], outs[1][1], strict=True))
+    g = torch.randn_like(outs[0][0])
+    grads = [torch.autograd.grad(y, list(net.parameters()), g) for net, (y, _) in zip((ref, fused), outs, strict=True)]
+    for a, b in zip(*grads, strict=True):
+        assert (a - b).abs().max() < 1e-4 * max(1.0, b.abs().max().item())
 
 
 def _obs(n, seed=0):
@@ -236,7 +275,7 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
-@pytest.mark.parametrize("impl", [WarpScan.apply, WarpTiledScan.apply], ids=["warp", "warp_tiled"])
+@pytest.mark.parametrize("impl", [WarpScan.apply, WarpTiledScan.apply], ids=["warp", "fused"])
 def test_cuda_warp_scan_matches_reference(monkeypatch, impl):
     # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)

@@ -21,6 +21,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
+from .causal_conv import K_CONV, WarpCausalConv
 from .scan import selective_scan
 
 
@@ -68,7 +69,10 @@ class MambaLayer(nn.Module):
     def forward(self, h: torch.Tensor, ssm: torch.Tensor, conv: torch.Tensor):
         """``h [B, L, d]``, ``ssm [B, E, N]``, ``conv [B, E, K-1]`` -> (``[B, L, d]``, new ssm, new conv)."""
         x_in, z = self.in_proj(h).chunk(2, dim=-1)
-        xc, new_conv = self.causal_conv(x_in, conv, shifted=not h.is_cuda)
+        if self.scan_impl == "fused" and self.d_conv == K_CONV:  # one Warp kernel each way
+            xc, new_conv = WarpCausalConv.apply(x_in, conv, self.conv_weight, self.conv_bias)
+        else:
+            xc, new_conv = self.causal_conv(x_in, conv, shifted=not h.is_cuda)
         dt, B, C = torch.split(self.x_proj(xc), [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = self.dt_proj(dt)
         A = -torch.exp(self.A_log.float())

@@ -531,6 +531,8 @@ class WarpTiledScan(torch.autograd.Function):
     def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None):
         wp.init()
         bt, L, e = u.shape
+        if A.shape[-1] != N_STATE or e > 1024:
+            raise ValueError(f"the fused scan needs d_state={N_STATE} and d_inner <= 1024, got {A.shape[-1]}, {e}")
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
         zf = None if z is None else z.detach().float()
@@ -573,12 +575,12 @@ class WarpTiledScan(torch.autograd.Function):
 
 
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None):
-    """Dispatch: ``impl`` in {"auto", "warp", "warp_tiled", "chunked", "reference"}. With ``z [Bt, L, E]`` the
-    output is the gated ``y * SiLU(z)`` (fused into the kernels by "warp_tiled", in torch otherwise)."""
+    """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
+    output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise)."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
-    if impl == "warp_tiled":
+    if impl == "fused":
         return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z)
     if impl == "warp":
         y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)

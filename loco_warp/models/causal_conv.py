@@ -1,0 +1,154 @@
+"""Causal depthwise conv + SiLU of the Mamba layer as one Warp kernel each way, with the carried conv state.
+
+    xp     = [conv_state (K-1 inputs of the previous call) ; x_in]      [B, K-1+L, E]
+    xc_t   = SiLU(bias + sum_k w_k * xp_{t+k})                          [B, L, E]
+    state' = last K-1 rows of xp
+
+:class:`WarpCausalConv` computes this with one thread per (batch, channel) walking the tokens with the last
+K-1 inputs in registers: x_in is read once (a strided view of in_proj's output is fine) and xc written once,
+where the torch path concatenates, transposes, convolves and applies SiLU as separate passes. The backward
+recomputes the pre-activations and forms dx, the conv-state gradient and per-batch partial dw, db (summed
+over the batch by torch). Same values as ``MambaLayer.causal_conv`` (checked in float64 by the tests).
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+K_CONV = 4
+"""Kernel width the Warp kernels are compiled for (Mamba's d_conv)."""
+_win = wp.types.vector(length=K_CONV, dtype=wp.float32)
+
+
+@wp.kernel(enable_backward=False)
+def _conv_fwd_kernel(
+    x: wp.array3d[wp.float32],
+    state: wp.array3d[wp.float32],
+    w: wp.array2d[wp.float32],
+    bias: wp.array[wp.float32],
+    xc: wp.array3d[wp.float32],
+    new_state: wp.array3d[wp.float32],
+):
+    b, e = wp.tid()
+    L = x.shape[1]
+    wk = _win()
+    win = _win()  # win[k]: xp_{t+k} once the token's input is in win[K-1]
+    for k in range(K_CONV):
+        wk[k] = w[e, k]
+    for k in range(K_CONV - 1):
+        win[k + 1] = state[b, e, k]
+    c0 = bias[e]
+    for t in range(L):
+        for k in range(K_CONV - 1):
+            win[k] = win[k + 1]
+        win[K_CONV - 1] = x[b, t, e]
+        pre = c0
+        for k in range(K_CONV):
+            pre += wk[k] * win[k]
+        xc[b, t, e] = pre / (1.0 + wp.exp(-pre))
+    for k in range(K_CONV - 1):
+        new_state[b, e, k] = win[k + 1]
+
+
+@wp.func
+def _xp(x: wp.array3d[wp.float32], state: wp.array3d[wp.float32], b: int, s: int, e: int):
+    """xp_s: the carried inputs for s < K-1, then x_in."""
+    if s < K_CONV - 1:
+        return state[b, e, s]
+    return x[b, s - (K_CONV - 1), e]
+
+
+@wp.kernel(enable_backward=False)
+def _conv_bwd_kernel(
+    x: wp.array3d[wp.float32],
+    state: wp.array3d[wp.float32],
+    w: wp.array2d[wp.float32],
+    bias: wp.array[wp.float32],
+    g_xc: wp.array3d[wp.float32],
+    g_new_state: wp.array3d[wp.float32],
+    g_x: wp.array3d[wp.float32],
+    g_state: wp.array3d[wp.float32],
+    g_w_part: wp.array3d[wp.float32],
+    g_b_part: wp.array2d[wp.float32],
+):
+    """Walk s over the K-1+L rows of xp: g_pre_s (s < L) joins a window of the last K, and
+    dL/dxp_s = sum_k w_k g_pre_{s-k} (+ the new state's gradient for the last K-1 rows)."""
+    b, e = wp.tid()
+    L = x.shape[1]
+    wk = _win()
+    gw = _win()
+    gwin = _win()  # gwin[k] = g_pre_{s-k}
+    for k in range(K_CONV):
+        wk[k] = w[e, k]
+    c0 = bias[e]
+    gb = float(0.0)
+    for s in range(L + K_CONV - 1):
+        for kk in range(K_CONV - 1):
+            k = K_CONV - 1 - kk
+            gwin[k] = gwin[k - 1]
+        gwin[0] = 0.0
+        if s < L:  # pre-activation of token s from xp_s .. xp_{s+K-1}
+            pre = c0
+            for k in range(K_CONV):
+                pre += wk[k] * _xp(x, state, b, s + k, e)
+            sg = 1.0 / (1.0 + wp.exp(-pre))
+            gp = g_xc[b, s, e] * sg * (1.0 + pre * (1.0 - sg))
+            gwin[0] = gp
+            gb += gp
+            for k in range(K_CONV):
+                gw[k] += gp * _xp(x, state, b, s + k, e)
+        g = float(0.0)
+        for k in range(K_CONV):
+            if s - k >= 0 and s - k < L:
+                g += wk[k] * gwin[k]
+        if s >= L:  # the last K-1 rows of xp are the new conv state
+            g += g_new_state[b, e, s - L]
+        if s < K_CONV - 1:
+            g_state[b, e, s] = g
+        else:
+            g_x[b, s - (K_CONV - 1), e] = g
+    for k in range(K_CONV):
+        g_w_part[b, e, k] = gw[k]
+    g_b_part[b, e] = gb
+
+
+def _launch(kernel, dim, inputs, t: torch.Tensor):
+    device = "cpu" if t.device.type == "cpu" else f"cuda:{t.device.index or 0}"
+    with wp.ScopedDevice(device):
+        if t.is_cuda:
+            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+                wp.launch(kernel, dim=dim, inputs=inputs)
+        else:
+            wp.launch(kernel, dim=dim, inputs=inputs)
+
+
+class WarpCausalConv(torch.autograd.Function):
+    """``(x_in [B, L, E], state [B, E, K-1], weight [E, K], bias [E])`` -> ``(xc [B, L, E], new state)``."""
+
+    @staticmethod
+    def forward(ctx, x_in, state, weight, bias):
+        wp.init()
+        bt, L, e = x_in.shape
+        if weight.shape[-1] != K_CONV:
+            raise ValueError(f"WarpCausalConv is compiled for d_conv={K_CONV}, got {weight.shape[-1]}")
+        x = x_in.detach().float()
+        st, w, bb = (t.detach().contiguous().float() for t in (state, weight, bias))
+        xc = torch.empty(bt, L, e, device=x_in.device)
+        new_state = torch.empty(bt, e, K_CONV - 1, device=x_in.device)
+        _launch(_conv_fwd_kernel, (bt, e), [wp.from_torch(t) for t in (x, st, w, bb, xc, new_state)], x_in)
+        ctx.save_for_backward(x, st, w, bb)
+        return xc, new_state
+
+    @staticmethod
+    def backward(ctx, g_xc, g_new_state):
+        x, st, w, bb = ctx.saved_tensors
+        bt, L, e = x.shape
+        g_xc = torch.zeros(bt, L, e, device=x.device) if g_xc is None else g_xc.detach().contiguous().float()
+        g_ns = (torch.zeros_like(st) if g_new_state is None else g_new_state.detach().contiguous().float())
+        g_x, g_state = torch.empty(bt, L, e, device=x.device), torch.empty_like(st)
+        g_w_part = torch.empty(bt, e, K_CONV, device=x.device)
+        g_b_part = torch.empty(bt, e, device=x.device)
+        _launch(_conv_bwd_kernel, (bt, e),
+                [wp.from_torch(t) for t in (x, st, w, bb, g_xc, g_ns, g_x, g_state, g_w_part, g_b_part)], x)
+        return g_x, g_state, g_w_part.sum(0), g_b_part.sum(0)
