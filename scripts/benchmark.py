@@ -123,7 +123,10 @@ def main() -> None:
         rows["PPO update"] = (samples / up_s, up_s * 1e3)
         rows["PPO iteration"] = (samples / it_s, it_s * 1e3)
 
-    print(f"\n{env_cfg.task} | {n} envs | {name} | policy {train_cfg.policy} | build {build_s:.1f} s")
+    # Peak of torch's allocator over the whole run (Warp's simulation buffers are not in it).
+    peak_gib = torch.cuda.max_memory_allocated(torch.device(dev)) / 2**30 if dev.startswith("cuda") else None
+    print(f"\n{env_cfg.task} | {n} envs | {name} | policy {train_cfg.policy} | build {build_s:.1f} s"
+          + (f" | torch peak {peak_gib:.1f} GiB" if peak_gib is not None else ""))
     print(f"{'measurement':<20} {'env-steps/s':>14} {'ms / call':>12}")
     for k, (rate, ms) in rows.items():
         print(f"{k:<20} {rate:>14,.0f} {ms:>12.2f}")
@@ -133,6 +136,7 @@ def main() -> None:
     print(json.dumps({
         "task": env_cfg.task, "num_envs": n, "device": name, "policy": train_cfg.policy,
         "shared_trunk": train_cfg.shared_trunk, "mixed_precision": train_cfg.mixed_precision,
+        "policy_kwargs": train_cfg.policy_kwargs, "torch_peak_gib": None if peak_gib is None else round(peak_gib, 2),
         **{_KEYS[k]: round(v[0], 1) for k, v in rows.items()},
         "ms_per_call": {k: round(v[1], 3) for k, v in rows.items()},
         "ppo_iteration_share_of_physics_depth": None if share is None else round(share, 4),
