@@ -41,6 +41,36 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
+def test_reference_scan_reset_starts_from_a_zero_state():
+    """keep_t = 0 drops the state before token t: the same as a fresh scan from h = 0 from there on."""
+    u, dt, bias, A, B, C, D, h0 = _scan_inputs(L=20)
+    keep = torch.ones(3, 20, dtype=torch.float64)
+    keep[1, 7] = 0.0
+    y, h = scan_reference(u, dt, bias, A, B, C, D, h0, keep)
+    y2, h2 = scan_reference(u[1:2, 7:], dt[1:2, 7:], bias, A, B[1:2, 7:], C[1:2, 7:], D, torch.zeros_like(h0[:1]))
+    assert (y[1:2, 7:] - y2).abs().max() < 1e-12 and (h[1:2] - h2).abs().max() < 1e-12
+    y3, _ = scan_reference(u, dt, bias, A, B, C, D, h0)
+    assert torch.equal(y[[0, 2]], y3[[0, 2]]) and torch.equal(y[1, :7], y3[1, :7])
+
+
+@pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
+@pytest.mark.parametrize("L", [37, 5])
+def test_scans_with_resets_match_float64_reference(impl, L):
+    """Episode starts inside a sequence (keep = 0, first token included): values and gradients."""
+    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0)]
+    keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(3)) > 0.2).double()
+    keep[0, 0] = keep[2, L - 1] = 0.0
+    y, h = scan_reference(*ref, keep)
+    gy, gh = torch.randn_like(y), torch.randn_like(h)
+    g_ref = torch.autograd.grad((y, h), ref, (gy, gh))
+    xs = [x.detach().float().requires_grad_() for x in ref]
+    y2, h2 = selective_scan(*xs, impl=impl, keep=keep.float())
+    assert (y2.double() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
+    assert (h2.double() - h).abs().max() <= 1e-4 * max(1.0, h.abs().max().item())
+    for a, b in zip(torch.autograd.grad((y2, h2), xs, (gy.float(), gh.float())), g_ref, strict=True):
+        assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+
+
 @pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 1])
 def test_gated_scan_matches_float64_reference(impl, L):

@@ -8,7 +8,11 @@
     B, C  : [Bt, L, N]   input-dependent input / output projections
     D     : [E]          skip
     h0    : [Bt, E, N]   state before the first token
-    h_t   = exp(Delta_t A) * h_{t-1} + Delta_t B_t u_t ;  y_t = <C_t, h_t> + D u_t
+    keep  : [Bt, L]      optional; 0 where a new episode starts at token t (the state before it is dropped)
+    h_t   = exp(Delta_t A) * keep_t * h_{t-1} + Delta_t B_t u_t ;  y_t = <C_t, h_t> + D u_t
+
+``keep`` folds into the decay (``exp(Delta_t A) keep_t``), so every implementation's forward and backward treat
+it as part of the decay: no state and no gradient crosses a reset.
 
 * :func:`scan_reference` -- plain autograd loop (``unbind``, no ``x[:, t]`` slicing); the oracle of the tests.
 * :class:`ChunkedScan` -- memory-lean autograd.Function: the forward keeps only the states at chunk starts,
@@ -32,24 +36,30 @@ CHUNK = 16
 """Tokens between stored states (memory of the stored states: L / CHUNK x [Bt, E, N])."""
 
 
-def scan_reference(u, dt, dt_bias, A, B, C, D, h0):
+def scan_reference(u, dt, dt_bias, A, B, C, D, h0, keep=None):
     """Sequential reference; autograd through every step (memory O(L * Bt * E * N))."""
     delta = F.softplus(dt + dt_bias)
     h = h0
     ys = []
-    for u_t, d_t, b_t, c_t in zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1), strict=True):
+    keeps = keep.unbind(1) if keep is not None else [None] * u.shape[1]
+    for u_t, d_t, b_t, c_t, k_t in zip(u.unbind(1), delta.unbind(1), B.unbind(1), C.unbind(1), keeps, strict=True):
+        if k_t is not None:
+            h = h * k_t[:, None, None]
         h = torch.exp(d_t[..., None] * A) * h + (d_t * u_t)[..., None] * b_t[:, None, :]
         ys.append((h * c_t[:, None, :]).sum(-1) + D * u_t)
     return torch.stack(ys, dim=1), h
 
 
-def _chunk_states(delta, du, A, B, h, t0, t1, dA, hs):
-    """Decays ``exp(Delta_t A)`` into ``dA[:k]`` and states ``h_t = exp(Delta_t A) h_{t-1} + Delta_t u_t B_t``
+def _chunk_states(delta, du, A, B, h, t0, t1, dA, hs, keep=None):
+    """Decays ``exp(Delta_t A)`` (times ``keep [L, Bt]``, time-major) into ``dA[:k]`` and states
+    ``h_t = exp(Delta_t A) h_{t-1} + Delta_t u_t B_t``
     into ``hs[:k]`` of the time-major tokens ``[t0, t1)`` (k of them) from state ``h``: the decays and inputs of
     the chunk at once, then one fused multiply-add per token."""
     k = t1 - t0
     dA, hs = dA[:k], hs[:k]
     torch.mul(delta[t0:t1, :, :, None], A, out=dA).exp_()
+    if keep is not None:
+        dA.mul_(keep[t0:t1, :, None, None])
     torch.mul(du[t0:t1, :, :, None], B[t0:t1, :, None, :], out=hs)
     for i in range(k):
         hs[i].addcmul_(dA[i], h)
@@ -69,7 +79,7 @@ class ChunkedScan(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0):
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, keep=None):
         with torch.no_grad():
             bt, L, e = u.shape
             n = A.shape[-1]
@@ -78,6 +88,7 @@ class ChunkedScan(torch.autograd.Function):
             u_tm = u.transpose(0, 1).contiguous()
             du = delta * u_tm
             B_tm, C_tm = B.transpose(0, 1).contiguous(), C.transpose(0, 1).contiguous()
+            keep_tm = None if keep is None else keep.to(u.dtype).t().contiguous()
             y = torch.empty(L, bt, e, dtype=u.dtype, device=u.device)
             dA = torch.empty(CHUNK, bt, e, n, dtype=u.dtype, device=u.device)
             hs = torch.empty(2, CHUNK, bt, e, n, dtype=u.dtype, device=u.device)  # alternating: h is the last one
@@ -85,17 +96,19 @@ class ChunkedScan(torch.autograd.Function):
             for c, t0 in enumerate(range(0, L, CHUNK)):
                 t1 = min(L, t0 + CHUNK)
                 kept.append(h if c == 0 else h.clone())
-                _, hs_c = _chunk_states(delta, du, A, B_tm, h, t0, t1, dA, hs[c % 2])
+                _, hs_c = _chunk_states(delta, du, A, B_tm, h, t0, t1, dA, hs[c % 2], keep_tm)
                 torch.matmul(hs_c, C_tm[t0:t1, :, :, None], out=y[t0:t1, :, :, None])  # <C_t, h_t>
                 h = hs_c[-1]
             y.addcmul_(u_tm, D)
             h = h.clone()
-        ctx.save_for_backward(u_tm, pre, A, B_tm, C_tm, D, *kept)
+        ctx.has_keep = keep_tm is not None
+        ctx.save_for_backward(u_tm, pre, A, B_tm, C_tm, D, *([keep_tm] if ctx.has_keep else []), *kept)
         return y.transpose(0, 1).contiguous(), h
 
     @staticmethod
     def backward(ctx, gy, gh_last):
         u_tm, pre, A, B_tm, C_tm, D, *kept = ctx.saved_tensors  # time-major [L, Bt, ...]
+        keep_tm = kept.pop(0) if ctx.has_keep else None
         L, bt, e = u_tm.shape
         n = A.shape[-1]
         delta = F.softplus(pre)
@@ -112,7 +125,7 @@ class ChunkedScan(torch.autograd.Function):
             t0, t1 = c * CHUNK, min(L, (c + 1) * CHUNK)
             k = t1 - t0
             h_start = kept[c]
-            dA, hs = _chunk_states(delta, du, A, B_tm, h_start, t0, t1, dA_buf, hs_buf)
+            dA, hs = _chunk_states(delta, du, A, B_tm, h_start, t0, t1, dA_buf, hs_buf, keep_tm)
             G, P = G_buf[:k], P_buf[:k]
             # adjoint of h_t: G_t = C_t gy_t + exp(Delta_{t+1} A) G_{t+1}; g is the part from the later tokens
             torch.mul(gy_tm[t0:t1, :, :, None], C_tm[t0:t1, :, None, :], out=G)
@@ -133,7 +146,7 @@ class ChunkedScan(torch.autograd.Function):
         gbias = gdt.sum((0, 1))
         gD = (gy_tm * u_tm).sum((0, 1))
         return (gu.transpose(0, 1), gdt.transpose(0, 1), gbias, gA, gB.transpose(0, 1), gC.transpose(0, 1), gD,
-                g.clone())
+                g.clone(), None)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -159,6 +172,8 @@ def _scan_fwd_kernel(
     Cm: wp.array3d[wp.float32],
     D: wp.array[wp.float32],
     h0: wp.array3d[wp.float32],
+    keep: wp.array2d[wp.float32],
+    use_keep: int,
     chunk: int,
     save: int,
     y: wp.array3d[wp.float32],
@@ -180,9 +195,12 @@ def _scan_fwd_kernel(
                 h_ck[b, t // chunk, e, n] = h[n]
         x = u[b, t, e]
         d = _softplus(dt[b, t, e] + bias)
+        kp = float(1.0)
+        if use_keep != 0:
+            kp = keep[b, t]
         acc = float(0.0)
         for n in range(N_STATE):
-            hn = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+            hn = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
             h[n] = hn
             acc += hn * Cm[b, t, n]
         y[b, t, e] = acc + d_skip * x
@@ -200,6 +218,8 @@ def _scan_fwd_gated_kernel(
     Cm: wp.array3d[wp.float32],
     D: wp.array[wp.float32],
     h0: wp.array3d[wp.float32],
+    keep: wp.array2d[wp.float32],
+    use_keep: int,
     z: wp.array3d[wp.float32],
     chunk: int,
     save: int,
@@ -223,9 +243,12 @@ def _scan_fwd_gated_kernel(
                 h_ck[b, t // chunk, e, n] = h[n]
         x = u[b, t, e]
         d = _softplus(dt[b, t, e] + bias)
+        kp = float(1.0)
+        if use_keep != 0:
+            kp = keep[b, t]
         acc = float(0.0)
         for n in range(N_STATE):
-            hn = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+            hn = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
             h[n] = hn
             acc += hn * Cm[b, t, n]
         zz = z[b, t, e]
@@ -245,6 +268,8 @@ def _scan_bwd_chunk_kernel(
     D: wp.array[wp.float32],
     h_ck: wp.array4d[wp.float32],
     gy: wp.array3d[wp.float32],
+    keep: wp.array2d[wp.float32],
+    use_keep: int,
     c: int,
     t0: int,
     t1: int,
@@ -278,8 +303,11 @@ def _scan_bwd_chunk_kernel(
     for t in range(t0, t1):
         x = u[b, t, e]
         d = _softplus(dt[b, t, e] + bias)
+        kp = float(1.0)
+        if use_keep != 0:
+            kp = keep[b, t]
         for n in range(N_STATE):
-            h[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+            h[n] = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
             hs[b, t - t0, n, e] = h[n]
     gd_acc = float(0.0)
     gbias_acc = float(0.0)
@@ -292,6 +320,9 @@ def _scan_bwd_chunk_kernel(
         gd_acc += g_y * x
         gx = g_y * d_skip
         gdelta = float(0.0)
+        kp = float(1.0)
+        if use_keep != 0:
+            kp = keep[b, t]
         for n in range(N_STATE):
             h_prev = float(0.0)
             if t > t0:
@@ -301,7 +332,7 @@ def _scan_bwd_chunk_kernel(
             b_n = Bm[b, t, n]
             g_h = g[n] + g_y * Cm[b, t, n]
             gB_part[b, t - t0, n, e] = g_h * d * x
-            da = wp.exp(d * a[n])
+            da = wp.exp(d * a[n]) * kp
             gdelta += g_h * (a[n] * da * h_prev + x * b_n)
             gx += g_h * d * b_n
             ga[n] += g_h * da * d * h_prev
@@ -324,11 +355,18 @@ _vec_bc = wp.types.vector(length=2 * N_STATE, dtype=wp.float32)
 
 
 @wp.func
-def _advance(h: _vec, a: _vec, d: float, x: float, Bm: wp.array3d[wp.float32], b: int, t: int):
-    """One token of the state recursion: ``exp(d a) * h + d x B_t``."""
+def _keep(keep: wp.array2d[wp.float32], use_keep: int, b: int, t: int):
+    if use_keep != 0:
+        return keep[b, t]
+    return 1.0
+
+
+@wp.func
+def _advance(h: _vec, a: _vec, d: float, x: float, kp: float, Bm: wp.array3d[wp.float32], b: int, t: int):
+    """One token of the state recursion: ``exp(d a) * keep * h + d x B_t``."""
     out = _vec()
     for n in range(N_STATE):
-        out[n] = wp.exp(d * a[n]) * h[n] + d * x * Bm[b, t, n]
+        out[n] = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
     return out
 
 
@@ -343,6 +381,8 @@ def _scan_bwd_tiled_kernel(
     D: wp.array[wp.float32],
     h_ck: wp.array4d[wp.float32],
     gy: wp.array3d[wp.float32],
+    keep: wp.array2d[wp.float32],
+    use_keep: int,
     z: wp.array3d[wp.float32],
     gated: int,
     chunk: int,
@@ -387,14 +427,15 @@ def _scan_bwd_tiled_kernel(
             for n in range(N_STATE):
                 h[n] = h_ck[b, c, e, n]
             for t in range(t0, s0):
-                h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], Bm, b, t)
+                h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], _keep(keep, use_keep, b, t), Bm, b, t)
             H = _sub_states()  # H[0]: the state before the sub-chunk, H[i + 1]: after its token i
             for n in range(N_STATE):
                 H[0, n] = h[n]
             for i in range(SUB):
                 t = s0 + i
                 if t < t1:
-                    h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], Bm, b, t)
+                    h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], _keep(keep, use_keep, b, t), Bm,
+                                 b, t)
                     for n in range(N_STATE):
                         H[i + 1, n] = h[n]
             for ii in range(SUB):
@@ -416,12 +457,13 @@ def _scan_bwd_tiled_kernel(
                     gd_acc += g_y * x
                     gx = g_y * d_skip
                     gdelta = float(0.0)
+                    kp = _keep(keep, use_keep, b, t)
                     v = _vec_bc()
                     for n in range(N_STATE):
                         h_prev = H[i, n]
                         b_n = Bm[b, t, n]
                         g_h = g[n] + g_y * Cm[b, t, n]
-                        da = wp.exp(d * a[n])
+                        da = wp.exp(d * a[n]) * kp
                         v[n] = g_h * d * x  # this channel's term of dB_t
                         v[N_STATE + n] = g_y * H[i + 1, n]  # and of dC_t
                         gdelta += g_h * (a[n] * da * h_prev + x * b_n)
@@ -465,6 +507,13 @@ def _launch_tiled(kernel, blocks: int, block_dim: int, inputs, device):
             wp.config.enable_cpu_blocks = old
 
 
+def _keep_args(keep, u: torch.Tensor):
+    """Kernel arguments (keep array, use_keep) for an optional ``keep [Bt, L]``; a 1x1 placeholder if None."""
+    if keep is None:
+        return torch.ones(1, 1, device=u.device), 0
+    return keep.detach().float().contiguous(), 1
+
+
 def _warp_device(t: torch.Tensor) -> str:
     return "cpu" if t.device.type == "cpu" else f"cuda:{t.device.index or 0}"
 
@@ -473,11 +522,12 @@ class WarpScan(torch.autograd.Function):
     """Fused Warp scan (forward in one launch; backward by chunk recomputation, one launch per chunk)."""
 
     @staticmethod
-    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0):
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, keep=None):
         wp.init()
         bt, L, e = u.shape
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
+        keep_t, use_keep = _keep_args(keep, u)
         n_chunks = (L + CHUNK - 1) // CHUNK
         save = bool(ctx.needs_input_grad and any(ctx.needs_input_grad))
         y = torch.empty(bt, L, e, device=u.device)
@@ -485,17 +535,18 @@ class WarpScan(torch.autograd.Function):
         h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
         _launch(
             _scan_fwd_kernel, (bt, e),
-            [*(wp.from_torch(x) for x in tensors), CHUNK, int(save),
+            [*(wp.from_torch(x) for x in tensors), wp.from_torch(keep_t), use_keep, CHUNK, int(save),
              wp.from_torch(y), wp.from_torch(h_ck), wp.from_torch(h_last)],
             dev,
         )
         if save:
-            ctx.save_for_backward(*tensors[:7], h_ck)
+            ctx.use_keep = use_keep
+            ctx.save_for_backward(*tensors[:7], h_ck, keep_t)
         return y, h_last
 
     @staticmethod
     def backward(ctx, gy, gh_last):
-        u, dt, dt_bias, A, B, C, D, h_ck = ctx.saved_tensors
+        u, dt, dt_bias, A, B, C, D, h_ck, keep_t = ctx.saved_tensors
         bt, L, e = u.shape
         dev = _warp_device(u)
         gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
@@ -508,7 +559,7 @@ class WarpScan(torch.autograd.Function):
         gA_part = torch.zeros(bt, e, N_STATE, device=u.device)
         gD_part = torch.zeros(bt, e, device=u.device)
         gbias_part = torch.zeros(bt, e, device=u.device)
-        ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy)]
+        ins = [*(wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy, keep_t)), ctx.use_keep]
         outs = [wp.from_torch(x) for x in (hs, gh, gu, gdt, gB_part, gA_part, gD_part, gbias_part)]
         for c in range((L + CHUNK - 1) // CHUNK - 1, -1, -1):
             t0, t1 = c * CHUNK, min(L, (c + 1) * CHUNK)
@@ -516,7 +567,7 @@ class WarpScan(torch.autograd.Function):
             _launch(_scan_bwd_chunk_kernel, (bt, e), [*ins, c, t0, t1, *outs], dev)
             gB[:, t0:t1] = gB_part[:, :k].sum(-1)
             gC[:, t0:t1] = torch.einsum("bte,btne->btn", gy[:, t0:t1], hs[:, :k])  # dC_t = sum_e dy_t,e h_t,e
-        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh
+        return gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh, None
 
 
 class WarpTiledScan(torch.autograd.Function):
@@ -528,7 +579,7 @@ class WarpTiledScan(torch.autograd.Function):
     never stores y, SiLU(z) or their product; the backward recomputes y from the states."""
 
     @staticmethod
-    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None):
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None):
         wp.init()
         bt, L, e = u.shape
         if A.shape[-1] != N_STATE or e > 1024:
@@ -536,25 +587,26 @@ class WarpTiledScan(torch.autograd.Function):
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
         zf = None if z is None else z.detach().float()
+        keep_t, use_keep = _keep_args(keep, u)
         n_chunks = (L + CHUNK - 1) // CHUNK
         save = bool(ctx.needs_input_grad and any(ctx.needs_input_grad))
         out = torch.empty(bt, L, e, device=u.device)
         h_last = torch.empty(bt, e, N_STATE, device=u.device)
         h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
-        ins = [wp.from_torch(x) for x in tensors]
+        ins = [*(wp.from_torch(x) for x in tensors), wp.from_torch(keep_t), use_keep]
         outs = [CHUNK, int(save), wp.from_torch(out), wp.from_torch(h_ck), wp.from_torch(h_last)]
         if zf is None:
             _launch(_scan_fwd_kernel, (bt, e), [*ins, *outs], dev)
         else:
             _launch(_scan_fwd_gated_kernel, (bt, e), [*ins, wp.from_torch(zf), *outs], dev)
         if save:
-            ctx.gated = zf is not None
-            ctx.save_for_backward(*tensors[:7], h_ck, *([zf] if zf is not None else []))
+            ctx.gated, ctx.use_keep = zf is not None, use_keep
+            ctx.save_for_backward(*tensors[:7], h_ck, keep_t, *([zf] if zf is not None else []))
         return out, h_last
 
     @staticmethod
     def backward(ctx, gy, gh_last):
-        u, dt, dt_bias, A, B, C, D, h_ck, *zs = ctx.saved_tensors
+        u, dt, dt_bias, A, B, C, D, h_ck, keep_t, *zs = ctx.saved_tensors
         bt, L, e = u.shape
         gy = torch.zeros_like(u) if gy is None else gy.detach().contiguous().float()
         gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
@@ -565,29 +617,31 @@ class WarpTiledScan(torch.autograd.Function):
         gD_part, gbias_part = torch.empty(bt, e, device=u.device), torch.empty(bt, e, device=u.device)
         z = zs[0] if ctx.gated else gy  # gy: a placeholder the kernel does not read
         gz = torch.empty_like(u) if ctx.gated else gu
-        ins = [wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy, z)]
+        ins = [*(wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy, keep_t)), ctx.use_keep,
+               wp.from_torch(z)]
         outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
                 *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part, gz))]
         _launch_tiled(_scan_bwd_tiled_kernel, bt, e, [*ins, int(ctx.gated), CHUNK, *outs], _warp_device(u))
         gB, gC = gBC.split(N_STATE, dim=-1)
         return (gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh,
-                gz if ctx.gated else None)
+                gz if ctx.gated else None, None)
 
 
-def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None):
+def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None):
     """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
-    output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise)."""
+    output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
+    0 at tokens that start a new episode (see the module docstring)."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "fused":
-        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z)
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep)
     if impl == "warp":
-        y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+        y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "chunked":
-        y, h = ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0)
+        y, h = ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "reference":
-        y, h = scan_reference(u, dt, dt_bias, A, B, C, D, h0)
+        y, h = scan_reference(u, dt, dt_bias, A, B, C, D, h0, keep)
     else:
         raise ValueError(f"unknown scan implementation '{impl}'")
     return (y if z is None else y * F.silu(z)), h
