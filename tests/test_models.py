@@ -107,24 +107,55 @@ def test_shifted_causal_conv_equals_conv1d(L):
 
 
 @pytest.mark.parametrize("L", [1, 2, 9])
-def test_warp_causal_conv_equals_conv1d(L):
-    """The fused Warp conv + SiLU (scan_impl="fused") against the float64 conv1d path: values, new conv state
-    and the gradients of input (a strided view), carried state, weight and bias, new-state gradient included."""
+@pytest.mark.parametrize("starts", [(), (0,), (1, 5), (8,)])
+def test_warp_causal_conv_equals_conv1d(L, starts):
+    """The fused Warp conv + SiLU (scan_impl="fused") against the float64 torch path (conv1d, or the masked
+    shifted conv with episode starts): values, new conv state and the gradients of input (a strided view),
+    carried state, weight and bias, new-state gradient included."""
     from loco_warp.models.causal_conv import WarpCausalConv
 
     torch.manual_seed(0)
     layer = MambaLayer(8).double()
     proj = torch.randn(3, L, 2 * layer.d_inner, dtype=torch.float64, requires_grad=True)
     conv = torch.randn(3, layer.d_inner, layer.d_conv - 1, dtype=torch.float64, requires_grad=True)
-    ref, ref_state = layer.causal_conv(proj[..., : layer.d_inner], conv, shifted=False)
+    keep = None
+    if starts:
+        keep = torch.ones(3, L, dtype=torch.float64)
+        for t in starts:
+            keep[1, min(t, L - 1)] = 0.0
+    ref, ref_state = layer.causal_conv(proj[..., : layer.d_inner], conv, shifted=False, keep=keep)
     g, g_state = torch.randn_like(ref), torch.randn_like(ref_state)
     params = [proj, conv, layer.conv_weight, layer.conv_bias]
     g_ref = torch.autograd.grad((ref, ref_state), params, (g, g_state))
     p32 = [t.detach().float().requires_grad_() for t in params]
-    out, state = WarpCausalConv.apply(p32[0][..., : layer.d_inner], *p32[1:])
+    out, state = WarpCausalConv.apply(p32[0][..., : layer.d_inner], *p32[1:], keep)
     assert (out.double() - ref).abs().max() < 1e-5 and (state.double() - ref_state).abs().max() < 1e-6
     for a, b in zip(torch.autograd.grad((out, state), p32, (g.float(), g_state.float())), g_ref, strict=True):
         assert (a.double() - b).abs().max() < 1e-5 * max(1.0, b.abs().max().item())
+
+
+@pytest.mark.parametrize("scan_impl", ["chunked", "fused"])
+def test_episode_start_inside_a_call_equals_a_fresh_start(scan_impl):
+    """Layers called on [episode A's tail ; episode B] with keep = 0 at B's first token give B exactly what a
+    fresh call from the zero state gives (outputs, final states, the gradients into B's inputs), and A's part
+    is unchanged; torch layers (masked shifted conv, chunked scan) and the fused Warp kernels."""
+    torch.manual_seed(0)
+    net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)
+    x = torch.randn(2, 30, 16, requires_grad=True)
+    state = tuple(torch.randn_like(s) for s in net.zero_state(2, "cpu"))
+    for start in (11, 1, 29):  # includes a start within the first K-1 tokens and on the last token
+        keep = torch.ones(2, 30)
+        keep[1, start] = 0.0
+        y, s_end = net(x, state, keep=keep)
+        y_a, _ = net(x[:, :start], state)
+        y_b, s_b = net(x[1:, start:], net.zero_state(1, "cpu"))
+        assert (y[:, :start] - y_a).abs().max() < 1e-5
+        assert (y[1:, start:] - y_b).abs().max() < 1e-5
+        assert all((a[:, 1:] - b).abs().max() < 1e-5 for a, b in zip(s_end, s_b, strict=True))
+        g = torch.randn_like(y_b)
+        (gx,) = torch.autograd.grad(y[1:, start:], x, g)
+        (gx_b,) = torch.autograd.grad(y_b, x, g)
+        assert (gx - gx_b).abs().max() < 1e-5 and gx[1, :start].abs().max() == 0.0
 
 
 @pytest.mark.parametrize("scan_impl", ["chunked", "warp", "fused"])

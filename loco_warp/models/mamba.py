@@ -48,38 +48,53 @@ class MambaLayer(nn.Module):
         """Flattened widths of (ssm state, conv state) per env."""
         return self.d_inner * self.d_state, self.d_inner * (self.d_conv - 1)
 
-    def causal_conv(self, x_in: torch.Tensor, conv: torch.Tensor, shifted: bool):
+    def causal_conv(self, x_in: torch.Tensor, conv: torch.Tensor, shifted: bool, keep: torch.Tensor | None = None):
         """SiLU(causal depthwise conv) of ``x_in [B, L, E]`` continued from ``conv [B, E, K-1]`` (the previous
         call's last K-1 inputs) -> (``xc [B, L, E]``, new conv state). ``shifted``: as K shifted multiply-adds in
         ``[B, L, E]`` (no transposes; on 2 CPU cores fwd+bwd 184 -> 154 ms per layer and mini-batch) instead of
-        ``F.conv1d`` on ``[B, E, L]`` (cuDNN on the GPU). Both give the same values."""
-        L = x_in.shape[1]
-        if not shifted:
+        ``F.conv1d`` on ``[B, E, L]`` (cuDNN on the GPU). Both give the same values. ``keep [B, L]``: 0 at tokens
+        that start a new episode; the inputs before such a token are masked out of its window and the later ones
+        (and out of the new conv state), always on the shifted path."""
+        L, K = x_in.shape[1], self.d_conv
+        if not shifted and keep is None:
             xp = torch.cat([conv, x_in.transpose(1, 2)], dim=-1)  # [B, E, K-1+L]
-            new_conv = xp[..., xp.shape[-1] - (self.d_conv - 1) :].contiguous()
+            new_conv = xp[..., xp.shape[-1] - (K - 1) :].contiguous()
             xc = F.conv1d(xp, self.conv_weight[:, None, :], self.conv_bias, groups=self.d_inner).transpose(1, 2)
             return F.silu(xc), new_conv
         xp = torch.cat([conv.transpose(1, 2), x_in], dim=1)  # [B, K-1+L, E]
-        new_conv = xp[:, L:].transpose(1, 2).contiguous()
-        xc = torch.addcmul(self.conv_bias, xp[:, :L], self.conv_weight[:, 0])
-        for k in range(1, self.d_conv):
-            xc = torch.addcmul(xc, xp[:, k : k + L], self.conv_weight[:, k])
+        if keep is None:
+            new_conv = xp[:, L:].transpose(1, 2).contiguous()
+            xc = torch.addcmul(self.conv_bias, xp[:, :L], self.conv_weight[:, 0])
+            for k in range(1, K):
+                xc = torch.addcmul(xc, xp[:, k : k + L], self.conv_weight[:, k])
+            return F.silu(xc), new_conv
+        # age: tokens since the last episode start (>= K-1 where there is none); xp_{t+k} is visible iff K-1-k <= age
+        idx = torch.arange(L, device=x_in.device)
+        last = torch.cummax(torch.where(keep == 0, idx, -(L + K)), dim=1).values
+        age = (idx - last)[..., None]  # [B, L, 1]
+        xc = self.conv_bias + xp[:, :L] * self.conv_weight[:, 0] * (age >= K - 1)
+        for k in range(1, K):
+            xc = xc + xp[:, k : k + L] * self.conv_weight[:, k] * (age >= K - 1 - k)
+        j = torch.arange(K - 1, device=x_in.device)
+        new_conv = (xp[:, L:] * (age[:, -1:] >= K - 2 - j[:, None])).transpose(1, 2).contiguous()
         return F.silu(xc), new_conv
 
-    def forward(self, h: torch.Tensor, ssm: torch.Tensor, conv: torch.Tensor):
-        """``h [B, L, d]``, ``ssm [B, E, N]``, ``conv [B, E, K-1]`` -> (``[B, L, d]``, new ssm, new conv)."""
+    def forward(self, h: torch.Tensor, ssm: torch.Tensor, conv: torch.Tensor, keep: torch.Tensor | None = None):
+        """``h [B, L, d]``, ``ssm [B, E, N]``, ``conv [B, E, K-1]`` -> (``[B, L, d]``, new ssm, new conv).
+        ``keep [B, L]`` (optional): 0 at tokens where a new episode starts; neither the ssm state nor the conv
+        window carries anything across such a token."""
         x_in, z = self.in_proj(h).chunk(2, dim=-1)
         if self.scan_impl == "fused" and self.d_conv == K_CONV:  # one Warp kernel each way
-            xc, new_conv = WarpCausalConv.apply(x_in, conv, self.conv_weight, self.conv_bias)
+            xc, new_conv = WarpCausalConv.apply(x_in, conv, self.conv_weight, self.conv_bias, keep)
         else:
-            xc, new_conv = self.causal_conv(x_in, conv, shifted=not h.is_cuda)
+            xc, new_conv = self.causal_conv(x_in, conv, shifted=not h.is_cuda, keep=keep)
         dt, B, C = torch.split(self.x_proj(xc), [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = self.dt_proj(dt)
         A = -torch.exp(self.A_log.float())
         # The scan runs in fp32 whatever autocast made of its inputs (bf16 cannot hold the state's decay).
         gated, new_ssm = selective_scan(  # y * SiLU(z)
             *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
-            C.float().contiguous(), self.D, ssm.float(), impl=self.scan_impl, z=z,
+            C.float().contiguous(), self.D, ssm.float(), impl=self.scan_impl, z=z, keep=keep,
         )
         out = self.out_proj(gated)
         return self.norm(out + h), new_ssm, new_conv
@@ -101,8 +116,9 @@ class MambaBackbone(nn.Module):
         n = len(self.layers)
         return torch.zeros(n, batch, ds, device=device), torch.zeros(n, batch, dc, device=device)
 
-    def forward(self, tokens: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor], checkpoint_layers: bool = False):
-        """``tokens [B, L, d]`` -> (``[B, L, d]``, new state).
+    def forward(self, tokens: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor], checkpoint_layers: bool = False,
+                keep: torch.Tensor | None = None):
+        """``tokens [B, L, d]`` -> (``[B, L, d]``, new state); ``keep [B, L]``: see :meth:`MambaLayer.forward`.
 
         ``checkpoint_layers`` keeps only each layer's input for backward and recomputes the layer (activation
         checkpointing): ~13 KB per token per layer less memory for ~1/3 more compute, what lets PPO train on
@@ -116,9 +132,9 @@ class MambaBackbone(nn.Module):
             ssm = ssm_all[i].view(b, layer.d_inner, layer.d_state)
             conv = conv_all[i].view(b, layer.d_inner, layer.d_conv - 1)
             if checkpoint_layers and torch.is_grad_enabled():
-                h, s, c = checkpoint(layer, h, ssm, conv, use_reentrant=False)
+                h, s, c = checkpoint(layer, h, ssm, conv, keep, use_reentrant=False)
             else:
-                h, s, c = layer(h, ssm, conv)
+                h, s, c = layer(h, ssm, conv, keep)
             new_ssm.append(s.reshape(b, -1))
             new_conv.append(c.reshape(b, -1))
         return h, (torch.stack(new_ssm), torch.stack(new_conv))
