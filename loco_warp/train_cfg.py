@@ -47,6 +47,10 @@ class PPOCfg:
     """Clip the value update like the policy update."""
     normalize_advantage_per_mini_batch: bool = False
     """Normalize advantages per mini-batch instead of over the whole rollout (always normalized)."""
+    packed_trajectories: bool = True
+    """Recurrent policies: mini-batches of whole env rollouts whose state restarts inside the scan at episode
+    starts (no padding; :class:`~loco_warp.models.storage.PackedRolloutStorage`), instead of rsl-rl's
+    trajectory pieces padded to the rollout length. Same samples and gradients, less work."""
 
 
 @dataclass(kw_only=True)
@@ -120,6 +124,7 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
             "min_learning_rate": p.min_learning_rate,
             "use_clipped_value_loss": p.use_clipped_value_loss,
             "normalize_advantage_per_mini_batch": p.normalize_advantage_per_mini_batch,
+            "packed_trajectories": p.packed_trajectories,
         },
         "actor": actor,
         "critic": critic,

@@ -9,6 +9,7 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from loco_warp.models import SharedTrunkPPO, SharedValueHead, TokenModel, model_cfgs
+from loco_warp.models.storage import PackedRolloutStorage
 
 SMALL = {"d_model": 32, "num_tokens": 32, "proprio_hidden": (32,), "head_hidden": (32,)}
 GROUPS = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
@@ -59,12 +60,16 @@ def test_shared_model_is_one_trunk_with_two_heads():
     assert n_shared < 0.6 * n_separate
 
 
-@pytest.mark.parametrize("policy", ["mamba", "transformer", "proprio_mlp"])
-def test_update_equals_step_by_step_rollout(policy):
-    """Log-probs and values recomputed on the stored mini-batches equal the rollout's (resets included)."""
+@pytest.mark.parametrize("policy,shared,packed", [("mamba", True, True), ("mamba", True, False),
+                                                   ("mamba", False, True), ("transformer", True, True),
+                                                   ("proprio_mlp", True, True)])
+def test_update_equals_step_by_step_rollout(policy, shared, packed):
+    """Log-probs and values recomputed on the stored mini-batches equal the rollout's (resets included), with
+    packed env rows (the default) and with rsl-rl's padded trajectories, shared trunk or separate critic."""
     torch.manual_seed(0)
     n, t = 6, 10
-    ppo = _ppo(policy, n, t)
+    ppo = _ppo(policy, n, t, shared=shared, packed_trajectories=packed)
+    assert isinstance(ppo.storage, PackedRolloutStorage) == (packed and policy == "mamba")
     _rollout(ppo, n, t)
     st = ppo.storage
     gen = st.recurrent_mini_batch_generator(2, 1) if ppo.actor.is_recurrent else st.mini_batch_generator(2, 1)

@@ -26,6 +26,7 @@ from rsl_rl.utils import resolve_class, unpad_trajectories
 from tensordict import TensorDict
 
 from .mamba import MambaBackbone
+from .storage import EPISODE_START
 
 ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
 """Activations of the MLPs (proprio encoder, heads) by name."""
@@ -228,7 +229,9 @@ class TokenModel(nn.Module):
 
         Rollout (``masks is None``): ``[N, F]``; a recurrent model starts from its carried state and, if
         ``advance``, carries the new one (a new tensor, never in place). Update (``masks [T, B]``): a recurrent
-        model scans the padded trajectories ``[T, B, ...]`` from ``hidden_state`` and returns padded ``[T, B, F]``;
+        model scans the trajectories ``[T, B, ...]`` from ``hidden_state`` and returns ``[T, B, F]``: padded
+        trajectories (rsl-rl's storage) or packed env rows whose ``obs["episode_start"] [T, B]`` marks where the
+        state restarts (:class:`~loco_warp.models.storage.PackedRolloutStorage`);
         a non-recurrent one drops the padding first and returns ``[K, F]`` (K valid samples).
         """
         if masks is None:
@@ -243,13 +246,20 @@ class TokenModel(nn.Module):
             if advance:
                 self.hidden_state = new_state
             return feat
-        if self.is_recurrent:  # padded trajectories [T, B_traj, ...] from the stored start states
+        if self.is_recurrent:  # trajectories [T, B, ...] from the stored start states
             t, b = masks.shape
             p, dep = self._inputs(obs, 2)
             tok = self._tokens(p, dep).view(t, b, self.seq_len, self.d_model)
             seq = tok.transpose(0, 1).reshape(b, t * self.seq_len, self.d_model)
+            keep = None
+            # packed env rows: the state restarts at each step that starts an episode (TensorDict has no `in`)
+            if EPISODE_START in obs.keys():  # noqa: SIM118
+                keep = torch.ones(b, t, self.seq_len, device=seq.device)
+                keep[:, :, 0] = (~obs[EPISODE_START].bool()).t()
+                keep = keep.view(b, t * self.seq_len)
             # Layer checkpointing is for GPU memory; on the CPU it would only add ~20% recompute.
-            out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers and seq.is_cuda)
+            out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers and seq.is_cuda,
+                                   keep=keep)
             out = out.view(b, t, self.seq_len, self.d_model).transpose(0, 1).reshape(t * b, self.seq_len, -1)
             return self._pool(out).view(t, b, -1)
         obs = unpad_trajectories(obs, masks)  # non-recurrent model handed padded trajectories

@@ -24,6 +24,7 @@ from rsl_rl.algorithms import PPO
 from tensordict import TensorDict
 
 from .actor_critic import ACTIVATIONS, TokenModel, _mlp, select_groups
+from .storage import PackedRolloutStorage
 
 
 class SharedValueHead(nn.Module):
@@ -94,6 +95,9 @@ class SharedValueHead(nn.Module):
 class LocoPPO(PPO):
     """rsl-rl PPO whose adaptive learning rate stays in ``[min_learning_rate, max_learning_rate]``.
 
+    ``packed_trajectories``: recurrent mini-batches as whole env rows with the episode starts marked
+    (:class:`~loco_warp.models.storage.PackedRolloutStorage`), not rsl-rl's padded trajectory pieces.
+
     rsl-rl's KL schedule multiplies the rate by 1.5 per mini-batch while the KL is below half its target and
     caps it at 1e-2, i.e. it reaches the cap within one iteration of 24 mini-batches. Measured on an H100
     (thin_obstacle, 4096 envs, Mamba): the rate sat at 1e-2 from iteration 2 to 50, the heads' ReLUs died
@@ -101,8 +105,12 @@ class LocoPPO(PPO):
     """
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
-                 **kwargs) -> None:
+                 packed_trajectories: bool = True, **kwargs) -> None:
         self._lr_bounds = (min_learning_rate, max_learning_rate)
+        if packed_trajectories and getattr(actor, "is_recurrent", False) and isinstance(actor, TokenModel):
+            # rsl-rl builds a plain RolloutStorage before the algorithm; only its mini-batch generator changes
+            # (same fields), and only TokenModel actors (and the critics beside them) read the episode starts.
+            storage.__class__ = PackedRolloutStorage
         super().__init__(actor, critic, storage, **kwargs)
 
     @property
