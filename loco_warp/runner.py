@@ -127,9 +127,11 @@ def action_spread(storage) -> float | None:
 
 
 def padding_waste(dones) -> float:
-    """Share of the positions a recurrent PPO update scans that are padding: rsl-rl cuts the rollout's
-    ``[T, N]`` env sequences at every done into trajectories and pads each to the longest (T when any env ran
-    the whole rollout), so ``1 - T N / (K T)`` with K trajectories = N + dones in steps 0..T-2."""
+    """Share of the positions rsl-rl's padded recurrent mini-batches would scan that are padding: rsl-rl cuts
+    the rollout's ``[T, N]`` env sequences at every done into trajectories and pads each to the longest (T when
+    any env ran the whole rollout), so ``1 - T N / (K T)`` with K trajectories = N + dones in steps 0..T-2.
+    The packed mini-batches (``train.ppo.packed_trajectories``, the default) scan none of it: this is what
+    they save."""
     d = dones.reshape(dones.shape[0], -1)
     n = d.shape[1]
     k = n + int(d[:-1].bool().sum())
