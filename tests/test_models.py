@@ -336,18 +336,24 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
-@pytest.mark.parametrize("impl", [WarpScan.apply, WarpTiledScan.apply], ids=["warp", "fused"])
-def test_cuda_warp_scan_matches_reference(monkeypatch, impl):
+@pytest.mark.parametrize("impl", ["warp", "fused"])
+@pytest.mark.parametrize("shape", [(5, 130, 64), (3, 1560, 256), (2, 65, 256)])  # the training / rollout shapes
+def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape):
+    """The CUDA kernels (gate and episode starts included) against the float64 reference on the CPU."""
     # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
-    ref = [x.requires_grad_() for x in _scan_inputs(bt=5, L=130, E=64, bias_shift=1.0)]
-    y, h = scan_reference(*ref)
-    gy, gh = torch.randn_like(y), torch.randn_like(h)
-    g_ref = torch.autograd.grad((y, h), ref, (gy, gh))
-    xs = [x.detach().float().cuda().requires_grad_() for x in ref]
-    y2, h2 = impl(*xs)
-    g2 = torch.autograd.grad((y2, h2), xs, (gy.float().cuda(), gh.float().cuda()))
-    assert (y2.double().cpu() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
+    bt, L, E = shape
+    ref = [x.requires_grad_() for x in _scan_inputs(bt=bt, L=L, E=E, bias_shift=1.0)]
+    zz = torch.randn(bt, L, 2 * E, dtype=torch.float64).requires_grad_()
+    keep = (torch.rand(bt, L) > 0.05).double()
+    y, h = scan_reference(*ref, keep)
+    out = y * torch.nn.functional.silu(zz[..., E:])
+    gy, gh = torch.randn_like(out), torch.randn_like(h)
+    g_ref = torch.autograd.grad((out, h), [*ref, zz], (gy, gh))
+    xs = [x.detach().float().cuda().requires_grad_() for x in [*ref, zz]]
+    out2, h2 = selective_scan(*xs[:-1], impl=impl, z=xs[-1][..., E:], keep=keep.float().cuda())
+    g2 = torch.autograd.grad((out2, h2), xs, (gy.float().cuda(), gh.float().cuda()))
+    assert (out2.double().cpu() - out).abs().max() <= 1e-4 * max(1.0, out.abs().max().item())
     for a, b in zip(g2, g_ref, strict=True):
         assert (a.double().cpu() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
