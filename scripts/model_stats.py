@@ -38,8 +38,11 @@ def _obs(n, device, t=None):
                        "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
 
 
-def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=True):
+def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=True,
+           scan_block=256):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
+    if scan_block != 256:
+        kw["scan_block"] = scan_block
     if amp:
         kw["mixed_precision"] = True
     if not checkpoint_layers:
@@ -121,6 +124,8 @@ def main() -> None:
     p.add_argument("--profile", action="store_true", help="print the top CUDA kernels of rollout and training")
     p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "fused", "chunked"],
                    help="selective-scan implementation of the Mamba layers")
+    p.add_argument("--scan_block", type=positive_int, default=256,
+                   help="channels per block of the fused scan's backward (scan_impl fused)")
     args = p.parse_args()
     configure_torch()
     if args.policy not in POLICIES:
@@ -134,11 +139,11 @@ def main() -> None:
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
-                           not args.no_layer_checkpointing)
+                           not args.no_layer_checkpointing, args.scan_block)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
-              "scan_impl": args.scan_impl, "layer_checkpointing": not args.no_layer_checkpointing, "device": name,
-              "num_envs": n}
+              "scan_impl": args.scan_impl, "scan_block": args.scan_block,
+              "layer_checkpointing": not args.no_layer_checkpointing, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
     report["params_total"] = report["params_actor"] + report["params_critic"]
@@ -227,7 +232,7 @@ def _scan_bench(model, n, b, t, dev):
             req = [x.clone().requires_grad_() for x in xs]
 
             def fwd_bwd(req=req):
-                y, h = selective_scan(*req, impl=impl)
+                y, h = selective_scan(*req, impl=impl, block=layer.scan_block)
                 torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 
             out[f"scan_fwd_bwd_ms_train_{name}"] = _timed(fwd_bwd, dev, 3)

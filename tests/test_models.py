@@ -56,7 +56,8 @@ def test_reference_scan_reset_starts_from_a_zero_state():
 @pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 5])
 def test_scans_with_resets_match_float64_reference(impl, L):
-    """Episode starts inside a sequence (keep = 0, first token included): values and gradients."""
+    """Episode starts inside a sequence (keep = 0, first token included): values and gradients; the fused
+    backward also with blocks of 4 channels (two partial sums per token)."""
     ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0)]
     keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(3)) > 0.2).double()
     keep[0, 0] = keep[2, L - 1] = 0.0
@@ -64,7 +65,7 @@ def test_scans_with_resets_match_float64_reference(impl, L):
     gy, gh = torch.randn_like(y), torch.randn_like(h)
     g_ref = torch.autograd.grad((y, h), ref, (gy, gh))
     xs = [x.detach().float().requires_grad_() for x in ref]
-    y2, h2 = selective_scan(*xs, impl=impl, keep=keep.float())
+    y2, h2 = selective_scan(*xs, impl=impl, keep=keep.float(), block=4)
     assert (y2.double() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
     assert (h2.double() - h).abs().max() <= 1e-4 * max(1.0, h.abs().max().item())
     for a, b in zip(torch.autograd.grad((y2, h2), xs, (gy.float(), gh.float())), g_ref, strict=True):

@@ -104,6 +104,7 @@ class TokenModel(nn.Module):
         expand: int = 2,
         num_heads: int = 4,
         scan_impl: str = "auto",
+        scan_block: int = 256,
         checkpoint_layers: bool = True,
         mixed_precision: bool = False,
         activation: str = "elu",
@@ -146,7 +147,7 @@ class TokenModel(nn.Module):
             self.token_norm = nn.LayerNorm(d)
         if backbone == "mamba":
             self.backbone = MambaBackbone(d, num_layers, d_state=d_state, d_conv=d_conv, expand=expand,
-                                          scan_impl=scan_impl)
+                                          scan_impl=scan_impl, scan_block=scan_block)
         elif backbone == "transformer":
             layer = nn.TransformerEncoderLayer(d, num_heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
             self.backbone = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)

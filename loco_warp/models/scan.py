@@ -389,21 +389,24 @@ def _scan_bwd_tiled_kernel(
     gh: wp.array3d[wp.float32],
     gu: wp.array3d[wp.float32],
     gdt: wp.array3d[wp.float32],
-    gBC: wp.array2d[_vec_bc],
+    gBC: wp.array3d[_vec_bc],
     gA_part: wp.array3d[wp.float32],
     gD_part: wp.array2d[wp.float32],
     gbias_part: wp.array2d[wp.float32],
     gz: wp.array3d[wp.float32],
 ):
-    """The whole backward sweep in one launch: one block per batch row, one thread per channel (block_dim = E).
+    """The whole backward sweep in one launch: one block per (batch row, group of block_dim channels), one thread
+    per channel.
 
     Per chunk (last first) and per sub-chunk of SUB tokens (last first), each thread recomputes its state from
     the chunk's checkpoint up to the sub-chunk and keeps the sub-chunk's SUB states in registers, then runs the
     state adjoint back through them. dB_t and dC_t (sums over channels) are block reductions, one per token,
-    written as ``gBC[b, t] = (dB_t, dC_t)``: no per-channel ``[Bt, L, E, N]`` terms go through memory. ``gh``
+    written as ``gBC[b, t, group] = (dB_t, dC_t)`` summed over the block's channels (the caller sums the groups):
+    no per-channel ``[Bt, L, E, N]`` terms go through memory. ``gh``
     holds the adjoint of the last state on entry and that of ``h0`` on exit. ``gated``: ``gy`` is the gradient
     of ``y * SiLU(z)``; y is recomputed from the states and ``gz`` written."""
-    b, e = wp.tid()
+    b, grp, lane = wp.tid()
+    e = grp * wp.block_dim() + lane
     L = u.shape[1]
     a = _vec()
     g = _vec()
@@ -470,7 +473,7 @@ def _scan_bwd_tiled_kernel(
                         gx += g_h * d * b_n
                         ga[n] += g_h * da * d * h_prev
                         g[n] = g_h * da
-                    wp.tile_store(gBC[b], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(t,))
+                    wp.tile_store(gBC[b, t], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(grp,))
                     g_pre = gdelta / (1.0 + wp.exp(-pre))
                     gdt[b, t, e] = g_pre
                     gbias_acc += g_pre
@@ -492,17 +495,17 @@ def _launch(kernel, dim, inputs, device):
             wp.launch(kernel, dim=dim, inputs=inputs)
 
 
-def _launch_tiled(kernel, blocks: int, block_dim: int, inputs, device):
+def _launch_tiled(kernel, blocks, block_dim: int, inputs, device):
     """``wp.launch_tiled`` on torch's current stream; on the Warp CPU device the block's threads run as
     cooperative fibers (``warp.config.enable_cpu_blocks``, switched on for this launch only)."""
     with wp.ScopedDevice(device):
         if device.startswith("cuda"):
             with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
-                wp.launch_tiled(kernel, dim=[blocks], inputs=inputs, block_dim=block_dim)
+                wp.launch_tiled(kernel, dim=blocks, inputs=inputs, block_dim=block_dim)
             return
         old, wp.config.enable_cpu_blocks = wp.config.enable_cpu_blocks, True
         try:
-            wp.launch_tiled(kernel, dim=[blocks], inputs=inputs, block_dim=block_dim)
+            wp.launch_tiled(kernel, dim=blocks, inputs=inputs, block_dim=block_dim)
         finally:
             wp.config.enable_cpu_blocks = old
 
@@ -573,17 +576,20 @@ class WarpScan(torch.autograd.Function):
 class WarpTiledScan(torch.autograd.Function):
     """Fused Warp scan whose backward is one tiled launch (:func:`_scan_bwd_tiled_kernel`): a block of E threads
     per batch row reduces dB and dC over channels per token, so nothing of size ``[Bt, L, E, N]`` (nor a chunk of
-    it) goes through memory and no torch op runs per chunk. Needs E <= 1024 (one thread per channel).
+    it) goes through memory and no torch op runs per chunk. ``block`` channels per block (one thread each; E
+    if it does not divide E, at most 1024): smaller blocks reduce over fewer threads and leave E / block
+    partial sums per token for torch to add.
 
     With ``z [Bt, L, E]`` (may be a strided view) the Mamba gate is fused too: it returns ``y * SiLU(z)`` and
     never stores y, SiLU(z) or their product; the backward recomputes y from the states."""
 
     @staticmethod
-    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None):
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256):
         wp.init()
         bt, L, e = u.shape
-        if A.shape[-1] != N_STATE or e > 1024:
-            raise ValueError(f"the fused scan needs d_state={N_STATE} and d_inner <= 1024, got {A.shape[-1]}, {e}")
+        if A.shape[-1] != N_STATE or min(e, block) > 1024:
+            raise ValueError(f"the fused scan needs d_state={N_STATE} and <= 1024 channels per block, got "
+                             f"{A.shape[-1]}, {min(e, block)}")
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
         zf = None if z is None else z.detach().float()
@@ -600,7 +606,7 @@ class WarpTiledScan(torch.autograd.Function):
         else:
             _launch(_scan_fwd_gated_kernel, (bt, e), [*ins, wp.from_torch(zf), *outs], dev)
         if save:
-            ctx.gated, ctx.use_keep = zf is not None, use_keep
+            ctx.gated, ctx.use_keep, ctx.block = zf is not None, use_keep, block
             ctx.save_for_backward(*tensors[:7], h_ck, keep_t, *([zf] if zf is not None else []))
         return out, h_last
 
@@ -612,7 +618,8 @@ class WarpTiledScan(torch.autograd.Function):
         gh = (torch.zeros(bt, e, N_STATE, device=u.device) if gh_last is None
               else gh_last.detach().contiguous().float().clone())
         gu, gdt = torch.empty_like(u), torch.empty_like(dt)
-        gBC = torch.empty(bt, L, 2 * N_STATE, device=u.device)
+        block = ctx.block if e % ctx.block == 0 else e  # channels per block; the groups are summed below
+        gBC = torch.empty(bt, L, e // block, 2 * N_STATE, device=u.device)
         gA_part = torch.empty(bt, e, N_STATE, device=u.device)
         gD_part, gbias_part = torch.empty(bt, e, device=u.device), torch.empty(bt, e, device=u.device)
         z = zs[0] if ctx.gated else gy  # gy: a placeholder the kernel does not read
@@ -621,21 +628,23 @@ class WarpTiledScan(torch.autograd.Function):
                wp.from_torch(z)]
         outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
                 *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part, gz))]
-        _launch_tiled(_scan_bwd_tiled_kernel, bt, e, [*ins, int(ctx.gated), CHUNK, *outs], _warp_device(u))
-        gB, gC = gBC.split(N_STATE, dim=-1)
+        _launch_tiled(_scan_bwd_tiled_kernel, [bt, e // block], block, [*ins, int(ctx.gated), CHUNK, *outs],
+                      _warp_device(u))
+        gB, gC = (gBC[:, :, 0] if gBC.shape[2] == 1 else gBC.sum(2)).split(N_STATE, dim=-1)
         return (gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh,
-                gz if ctx.gated else None, None)
+                gz if ctx.gated else None, None, None)
 
 
-def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None):
+def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256):
     """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
     output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
-    0 at tokens that start a new episode (see the module docstring)."""
+    0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
+    backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E)."""
     if impl == "auto":
         # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
         impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "fused":
-        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep)
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block)
     if impl == "warp":
         y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "chunked":
