@@ -1,6 +1,6 @@
-"""Selective scan of Mamba-1 with an initial state, three implementations behind one contract:
+"""Selective scan of Mamba-1 with an initial state, four implementations behind one contract:
 
-    y, h_L = selective_scan(u, dt, dt_bias, A, B, C, D, h0)
+    y, h_L = selective_scan(u, dt, dt_bias, A, B, C, D, h0, keep=None, z=None)
 
     u, dt : [Bt, L, E]   input (after conv + SiLU) and raw (pre-softplus) step sizes
     dt_bias: [E]         Delta = softplus(dt + dt_bias)
@@ -22,8 +22,13 @@ it as part of the decay: no state and no gradient crosses a reset.
   states and writes the per-channel terms of dB and the states channel-last (coalesced), and torch reduces
   them over channels to dB and dC. Runs on CUDA and on the Warp CPU device. (A single-launch backward with
   256-way atomics on dB/dC was 2.3x slower on an H100: 172.5 vs 73.5 ms, 512 x 1560 tokens.)
+* :class:`WarpTiledScan` (``impl="fused"``) -- WarpScan's forward, the backward in one tiled launch whose
+  blocks reduce dB and dC over channels token by token (no per-channel terms in memory), and optionally the
+  Mamba gate fused in (``z``: returns ``y * SiLU(z)``). H100, 512 x 1560 x 256, fwd + bwd: 43.8 vs 63.6 ms.
 
-:func:`selective_scan` picks WarpScan on CUDA when ``N == 16`` (the compiled state width), else ChunkedScan.
+With ``z`` the other implementations apply the gate in torch. :func:`selective_scan` picks WarpScan on CUDA
+when ``N == 16`` (the compiled state width), else ChunkedScan; "fused" is opt-in until a full training
+iteration and a learning curve with it are measured on a GPU.
 """
 
 from __future__ import annotations
