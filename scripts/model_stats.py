@@ -189,7 +189,9 @@ def main() -> None:
         report.update(_scan_bench(actor, n, b, t, dev))
         per_env_step = sum(h.numel() for h in actor.backbone.zero_state(1, "cpu")) * 4  # bytes, [L, 1, D] each
         copies = 1 if shared else 2
+        # rsl-rl's storage keeps the state of every step; the packed storage (the default) only the first
         report["stored_hidden_gib_actor_critic"] = copies * per_env_step * n * t / 2**30
+        report["stored_hidden_gib_packed"] = copies * per_env_step * n / 2**30
 
     if args.ppo_update:
         report.update(_ppo_update(actor, critic, n, t, dev, args))

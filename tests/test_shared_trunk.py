@@ -84,6 +84,25 @@ def test_update_equals_step_by_step_rollout(policy, shared, packed):
     assert checked == n * t
 
 
+def test_packed_storage_keeps_only_the_first_hidden_state():
+    """Packed mini-batches read the state that went into the rollout's first step: only that one is stored
+    (zeros when the model had none, e.g. after a full reset), not one per step."""
+    torch.manual_seed(0)
+    n, t = 6, 10
+    ppo = _ppo("mamba", n, t)
+    _rollout(ppo, n, t)
+    assert all(s.shape[0] == 1 for s in ppo.storage.saved_hidden_state_a)
+    assert all(s.abs().max() == 0 for s in ppo.storage.saved_hidden_state_a)  # first rollout: zero state
+    ppo.storage.clear()
+    state = ppo.actor.get_hidden_state()
+    _rollout(ppo, n, t, seed=2)
+    assert all(torch.equal(s[0], h) for s, h in zip(ppo.storage.saved_hidden_state_a, state, strict=True))
+    ppo.storage.clear()
+    ppo.actor.reset()  # full reset: no carried state
+    _rollout(ppo, n, t, seed=3)
+    assert all(s.abs().max() == 0 for s in ppo.storage.saved_hidden_state_a)
+
+
 def test_bootstrap_value_does_not_advance_the_carried_state():
     ppo = _ppo("mamba")
     _rollout(ppo, 6, 10)

@@ -8,6 +8,8 @@ with ``observations["episode_start"] [T, B]`` (True at a step whose episode bega
 this rollout) and the hidden states at the rollout's first step; a model that takes it
 (:class:`~loco_warp.models.actor_critic.TokenModel`) drops its carried state at those steps inside the scan.
 Same samples, same log-probs and values (tests/test_shared_trunk.py), no padding and no host synchronization.
+Only the rollout's first hidden state is read, so only that one is stored (rsl-rl keeps one per step: for the
+shared Mamba trunk at 4096 envs x 24 steps, 3.6 GiB instead of 0.15 GiB).
 """
 
 from __future__ import annotations
@@ -23,6 +25,23 @@ EPISODE_START = "episode_start"
 
 class PackedRolloutStorage(RolloutStorage):
     """rsl-rl's RolloutStorage whose recurrent mini-batches are packed env rows (see the module docstring)."""
+
+    def _save_hidden_states(self, hidden_states) -> None:
+        """Keep the hidden states that went into the rollout's first step only (``[1, layers, N, D]`` each). A
+        model's state is None before its first step (zero state): the buffer, zeros, is made when one appears."""
+        for which, hs in enumerate(hidden_states):
+            attr = "saved_hidden_state_a" if which == 0 else "saved_hidden_state_c"
+            if hs is None:  # no state yet (or dropped by a full reset): the rollout starts from zeros
+                if self.step == 0 and getattr(self, attr) is not None:
+                    for buf in getattr(self, attr):
+                        buf.zero_()
+                continue
+            hs = hs if isinstance(hs, tuple) else (hs,)
+            if getattr(self, attr) is None:
+                setattr(self, attr, [torch.zeros(1, *h.shape, device=self.device) for h in hs])
+            if self.step == 0:
+                for buf, h in zip(getattr(self, attr), hs, strict=True):
+                    buf[0].copy_(h)
 
     def recurrent_mini_batch_generator(self, num_mini_batches: int, num_epochs: int = 8
                                        ) -> Generator[RolloutStorage.Batch, None, None]:
