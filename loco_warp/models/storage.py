@@ -2,8 +2,9 @@
 
 rsl-rl's ``recurrent_mini_batch_generator`` cuts every env's rollout at its episode ends and pads each piece to
 the rollout length T, so a mini-batch of B envs holds B + (episode ends) trajectories of T steps, and it gathers
-the stored hidden states at every piece's start. With short episodes (early training: ~50-step falls at T = 24)
-that is ~1.5x the samples' work. :class:`PackedRolloutStorage` yields the B env rows as they are, ``[T, B]``,
+the stored hidden states at every piece's start. With short episodes that is much padding: 10-16% of the
+scanned positions in an H100 Mamba run (episodes of 50-180 steps, T = 24), 3-28% in CPU runs (2026-12-15).
+:class:`PackedRolloutStorage` yields the B env rows as they are, ``[T, B]``,
 with ``observations["episode_start"] [T, B]`` (True at a step whose episode began after the previous step of
 this rollout) and the hidden states at the rollout's first step; a model that takes it
 (:class:`~loco_warp.models.actor_critic.TokenModel`) drops its carried state at those steps inside the scan.
