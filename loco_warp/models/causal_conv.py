@@ -16,6 +16,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
+from .scan import _launch, _warp_device
+
 K_CONV = 4
 """Kernel width the Warp kernels are compiled for (Mamba's d_conv)."""
 _win = wp.types.vector(length=K_CONV, dtype=wp.float32)
@@ -136,16 +138,6 @@ def _conv_bwd_kernel(
     g_b_part[b, e] = gb
 
 
-def _launch(kernel, dim, inputs, t: torch.Tensor):
-    device = "cpu" if t.device.type == "cpu" else f"cuda:{t.device.index or 0}"
-    with wp.ScopedDevice(device):
-        if t.is_cuda:
-            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
-                wp.launch(kernel, dim=dim, inputs=inputs)
-        else:
-            wp.launch(kernel, dim=dim, inputs=inputs)
-
-
 class WarpCausalConv(torch.autograd.Function):
     """``(x_in [B, L, E], state [B, E, K-1], weight [E, K], bias [E], keep [B, L] or None)`` ->
     ``(xc [B, L, E], new state)``. ``keep`` 0 at a token that starts a new episode: no input before it is seen
@@ -164,7 +156,7 @@ class WarpCausalConv(torch.autograd.Function):
         xc = torch.empty(bt, L, e, device=x_in.device)
         new_state = torch.empty(bt, e, K_CONV - 1, device=x_in.device)
         _launch(_conv_fwd_kernel, (bt, e), [*(wp.from_torch(t) for t in (x, st, w, bb, kp)), ctx.use_keep,
-                                            wp.from_torch(xc), wp.from_torch(new_state)], x_in)
+                                            wp.from_torch(xc), wp.from_torch(new_state)], _warp_device(x_in))
         ctx.save_for_backward(x, st, w, bb, kp)
         return xc, new_state
 
@@ -179,5 +171,5 @@ class WarpCausalConv(torch.autograd.Function):
         g_b_part = torch.empty(bt, e, device=x.device)
         _launch(_conv_bwd_kernel, (bt, e),
                 [*(wp.from_torch(t) for t in (x, st, w, bb, kp)), ctx.use_keep,
-                 *(wp.from_torch(t) for t in (g_xc, g_ns, g_x, g_state, g_w_part, g_b_part))], x)
+                 *(wp.from_torch(t) for t in (g_xc, g_ns, g_x, g_state, g_w_part, g_b_part))], _warp_device(x))
         return g_x, g_state, g_w_part.sum(0), g_b_part.sum(0), None

@@ -179,12 +179,16 @@ def _scan_fwd_kernel(
     h0: wp.array3d[wp.float32],
     keep: wp.array2d[wp.float32],
     use_keep: int,
+    z: wp.array3d[wp.float32],
+    gated: int,
     chunk: int,
     save: int,
     y: wp.array3d[wp.float32],
     h_ck: wp.array4d[wp.float32],
     h_last: wp.array3d[wp.float32],
 ):
+    """One thread per (batch, channel) over all tokens; ``gated``: writes ``y * SiLU(z)`` (z may be a strided
+    view; a placeholder otherwise). ``save``: the states at chunk starts into ``h_ck``."""
     b, e = wp.tid()
     L = u.shape[1]
     h = _vec()
@@ -208,56 +212,11 @@ def _scan_fwd_kernel(
             hn = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
             h[n] = hn
             acc += hn * Cm[b, t, n]
-        y[b, t, e] = acc + d_skip * x
-    for n in range(N_STATE):
-        h_last[b, e, n] = h[n]
-
-
-@wp.kernel(enable_backward=False)
-def _scan_fwd_gated_kernel(
-    u: wp.array3d[wp.float32],
-    dt: wp.array3d[wp.float32],
-    dt_bias: wp.array[wp.float32],
-    A: wp.array2d[wp.float32],
-    Bm: wp.array3d[wp.float32],
-    Cm: wp.array3d[wp.float32],
-    D: wp.array[wp.float32],
-    h0: wp.array3d[wp.float32],
-    keep: wp.array2d[wp.float32],
-    use_keep: int,
-    z: wp.array3d[wp.float32],
-    chunk: int,
-    save: int,
-    out: wp.array3d[wp.float32],
-    h_ck: wp.array4d[wp.float32],
-    h_last: wp.array3d[wp.float32],
-):
-    """:func:`_scan_fwd_kernel` with the gate fused: ``out = y * SiLU(z)`` (z may be a strided view)."""
-    b, e = wp.tid()
-    L = u.shape[1]
-    h = _vec()
-    a = _vec()
-    for n in range(N_STATE):
-        h[n] = h0[b, e, n]
-        a[n] = A[e, n]
-    bias = dt_bias[e]
-    d_skip = D[e]
-    for t in range(L):
-        if save != 0 and t % chunk == 0:
-            for n in range(N_STATE):
-                h_ck[b, t // chunk, e, n] = h[n]
-        x = u[b, t, e]
-        d = _softplus(dt[b, t, e] + bias)
-        kp = float(1.0)
-        if use_keep != 0:
-            kp = keep[b, t]
-        acc = float(0.0)
-        for n in range(N_STATE):
-            hn = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
-            h[n] = hn
-            acc += hn * Cm[b, t, n]
-        zz = z[b, t, e]
-        out[b, t, e] = (acc + d_skip * x) * zz / (1.0 + wp.exp(-zz))
+        val = acc + d_skip * x
+        if gated != 0:
+            zz = z[b, t, e]
+            val = val * zz / (1.0 + wp.exp(-zz))
+        y[b, t, e] = val
     for n in range(N_STATE):
         h_last[b, e, n] = h[n]
 
@@ -543,8 +502,8 @@ class WarpScan(torch.autograd.Function):
         h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
         _launch(
             _scan_fwd_kernel, (bt, e),
-            [*(wp.from_torch(x) for x in tensors), wp.from_torch(keep_t), use_keep, CHUNK, int(save),
-             wp.from_torch(y), wp.from_torch(h_ck), wp.from_torch(h_last)],
+            [*(wp.from_torch(x) for x in tensors), wp.from_torch(keep_t), use_keep, wp.from_torch(y), 0, CHUNK,
+             int(save), wp.from_torch(y), wp.from_torch(h_ck), wp.from_torch(h_last)],
             dev,
         )
         if save:
@@ -606,10 +565,8 @@ class WarpTiledScan(torch.autograd.Function):
         h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
         ins = [*(wp.from_torch(x) for x in tensors), wp.from_torch(keep_t), use_keep]
         outs = [CHUNK, int(save), wp.from_torch(out), wp.from_torch(h_ck), wp.from_torch(h_last)]
-        if zf is None:
-            _launch(_scan_fwd_kernel, (bt, e), [*ins, *outs], dev)
-        else:
-            _launch(_scan_fwd_gated_kernel, (bt, e), [*ins, wp.from_torch(zf), *outs], dev)
+        gate = [wp.from_torch(out), 0] if zf is None else [wp.from_torch(zf), 1]  # z: a placeholder if ungated
+        _launch(_scan_fwd_kernel, (bt, e), [*ins, *gate, *outs], dev)
         if save:
             ctx.gated, ctx.use_keep, ctx.block = zf is not None, use_keep, block
             ctx.save_for_backward(*tensors[:7], h_ck, keep_t, *([zf] if zf is not None else []))
