@@ -38,15 +38,15 @@ def _obs(n, device, t=None):
                        "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
 
 
-def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=True,
+def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=False,
            scan_block=256):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
     if scan_block != 256:
         kw["scan_block"] = scan_block
     if amp:
         kw["mixed_precision"] = True
-    if not checkpoint_layers:
-        kw["checkpoint_layers"] = False
+    if checkpoint_layers:
+        kw["checkpoint_layers"] = True
     actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=shared, num_tokens=tokens, **kw)
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
     obs = _obs(n, device)
@@ -114,8 +114,8 @@ def main() -> None:
                    help="trajectories per training mini-batch (default 512 = 12288 samples on GPU, 16 on CPU)")
     p.add_argument("--separate", action="store_true", help="separate critic backbone instead of the shared trunk")
     p.add_argument("--amp", action="store_true", help="bf16 autocast of the trunk (train.mixed_precision)")
-    p.add_argument("--no_layer_checkpointing", action="store_true",
-                   help="keep every Mamba layer's activations for backward instead of recomputing them (GPU)")
+    p.add_argument("--layer_checkpointing", action="store_true",
+                   help="recompute every Mamba layer in backward instead of keeping its activations (GPU)")
     p.add_argument("--steps", type=positive_int, default=24, help="steps per trajectory")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--repeats", type=positive_int, default=10)
@@ -139,11 +139,11 @@ def main() -> None:
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
-                           not args.no_layer_checkpointing, args.scan_block)
+                           args.layer_checkpointing, args.scan_block)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
               "scan_impl": args.scan_impl, "scan_block": args.scan_block,
-              "layer_checkpointing": not args.no_layer_checkpointing, "device": name, "num_envs": n}
+              "layer_checkpointing": args.layer_checkpointing, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
     report["params_total"] = report["params_actor"] + report["params_critic"]
@@ -221,7 +221,7 @@ def _scan_bench(model, n, b, t, dev):
     layer = model.backbone.layers[0]
     e, n_state = layer.d_inner, layer.d_state
     impl = layer.scan_impl
-    name = impl if impl != "auto" else "warp" if dev.startswith("cuda") else "chunked"  # what "auto" picks
+    name = impl if impl != "auto" else "fused" if dev.startswith("cuda") else "chunked"  # what "auto" picks
     out = {}
     for label, bt, length in (("rollout", n, model.seq_len), ("train", b, t * model.seq_len)):
         xs = [torch.randn(bt, length, e, device=dev), torch.randn(bt, length, e, device=dev),

@@ -105,7 +105,7 @@ class TokenModel(nn.Module):
         num_heads: int = 4,
         scan_impl: str = "auto",
         scan_block: int = 256,
-        checkpoint_layers: bool = True,
+        checkpoint_layers: bool = False,
         mixed_precision: bool = False,
         activation: str = "elu",
         distribution_cfg: dict | None = None,

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .causal_conv import K_CONV, WarpCausalConv
-from .scan import selective_scan
+from .scan import N_STATE, selective_scan
 
 
 class MambaLayer(nn.Module):
@@ -86,7 +86,10 @@ class MambaLayer(nn.Module):
         ``keep [B, L]`` (optional): 0 at tokens where a new episode starts; neither the ssm state nor the conv
         window carries anything across such a token."""
         x_in, z = self.in_proj(h).chunk(2, dim=-1)
-        if self.scan_impl == "fused" and self.d_conv == K_CONV:  # one Warp kernel each way
+        impl = self.scan_impl
+        if impl == "auto":  # the fused Warp kernels on the GPU; on the single-threaded Warp CPU device torch's loop
+            impl = "fused" if h.is_cuda and self.d_state == N_STATE and self.d_conv == K_CONV else "chunked"
+        if impl == "fused" and self.d_conv == K_CONV:  # one Warp kernel each way
             xc, new_conv = WarpCausalConv.apply(x_in, conv, self.conv_weight, self.conv_bias, keep)
         else:
             xc, new_conv = self.causal_conv(x_in, conv, shifted=not h.is_cuda, keep=keep)
@@ -96,7 +99,7 @@ class MambaLayer(nn.Module):
         # The scan runs in fp32 whatever autocast made of its inputs (bf16 cannot hold the state's decay).
         gated, new_ssm = selective_scan(  # y * SiLU(z)
             *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
-            C.float().contiguous(), self.D, ssm.float(), impl=self.scan_impl, z=z, keep=keep,
+            C.float().contiguous(), self.D, ssm.float(), impl=impl, z=z, keep=keep,
             block=self.scan_block,
         )
         out = self.out_proj(gated)

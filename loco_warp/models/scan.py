@@ -603,8 +603,9 @@ def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, k
     0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
     backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E)."""
     if impl == "auto":
-        # The fused kernels win on GPU; on the (single-threaded) Warp CPU device torch's loop is as fast.
-        impl = "warp" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
+        # The fused kernels win on GPU (H100: fwd+bwd 44 ms vs 64 "warp"); on the single-threaded Warp CPU
+        # device torch's chunked loop is as fast.
+        impl = "fused" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
     if impl == "fused":
         return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block)
     if impl == "warp":
