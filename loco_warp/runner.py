@@ -213,6 +213,8 @@ def loco_runner_class():
                 raise UserError(f"checkpoint '{path}' does not fit this model ({str(e).splitlines()[0]})") from None
             if load_iteration:
                 self.current_learning_iteration = ckpt["iter"]
+                if hasattr(self.alg, "noise_iteration"):  # the noise ceiling continues where the run was
+                    self.alg.noise_iteration = ckpt["iter"] + 1
             infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
             if cfg.get("curriculum") and isinstance(infos.get("curriculum"), dict):
                 restore_curriculum(self.env, infos["curriculum"])

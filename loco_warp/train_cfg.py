@@ -51,6 +51,11 @@ class PPOCfg:
     """Recurrent policies: mini-batches of whole env rollouts whose state restarts inside the scan at episode
     starts (no padding; :class:`~loco_warp.models.storage.PackedRolloutStorage`), instead of rsl-rl's
     trajectory pieces padded to the rollout length. Same samples and gradients, less work."""
+    noise_std_final: float = 0.0
+    """Ceiling of the action noise's std (pre-tanh) after ``noise_std_iterations`` updates, lowered log-linearly
+    from ``TrainCfg.init_noise_std``; the learned std may go lower. 0 = off (the std is only learned)."""
+    noise_std_iterations: int = 500
+    """Updates over which the noise ceiling falls to ``noise_std_final``."""
 
 
 @dataclass(kw_only=True)
@@ -125,6 +130,8 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
             "use_clipped_value_loss": p.use_clipped_value_loss,
             "normalize_advantage_per_mini_batch": p.normalize_advantage_per_mini_batch,
             "packed_trajectories": p.packed_trajectories,
+            "noise_std_final": p.noise_std_final,
+            "noise_std_iterations": p.noise_std_iterations,
         },
         "actor": actor,
         "critic": critic,

@@ -111,7 +111,8 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
              "learning_rate": POSITIVE, "num_learning_epochs": AT_LEAST_ONE, "mini_batch_size": AT_LEAST_ONE,
              "min_mini_batches": AT_LEAST_ONE, "value_loss_coef": NON_NEGATIVE, "max_grad_norm": POSITIVE,
              "schedule": OneOf(lambda: ("fixed", "adaptive")), "desired_kl": POSITIVE,
-             "max_learning_rate": POSITIVE, "min_learning_rate": POSITIVE},
+             "max_learning_rate": POSITIVE, "min_learning_rate": POSITIVE, "noise_std_final": NON_NEGATIVE,
+             "noise_std_iterations": AT_LEAST_ONE},
     TrainCfg: {"policy": OneOf(_policies), "num_steps_per_env": AT_LEAST_ONE, "max_iterations": AT_LEAST_ONE,
                "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": POSITIVE},
 }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from rsl_rl.storage import RolloutStorage
@@ -258,3 +260,25 @@ def test_init_noise_std_sets_the_initial_action_std():
     actor = cls(_obs(6), GROUPS, "actor", 12, **cfg)
     actor(_obs(6), stochastic_output=True)
     assert torch.allclose(actor.output_std, torch.full_like(actor.output_std, 0.3))
+
+
+def test_noise_ceiling_falls_log_linearly_and_holds_the_learned_std():
+    """train.ppo.noise_std_final: after k of N updates the std is at most init * (final / init)^(k / N), then
+    final; a std the policy learned below the ceiling stays; off (0) leaves the std to the learning alone."""
+    ppo = _ppo("proprio_mlp", 6, 10, learning_rate=1e-3, noise_std_final=0.15, noise_std_iterations=2)
+    init = float(ppo.actor.distribution.log_std_param.exp().mean())
+    assert ppo.noise_std_ceiling(0) == pytest.approx(init)
+    assert ppo.noise_std_ceiling(1) == pytest.approx((init * 0.15) ** 0.5)
+    assert ppo.noise_std_ceiling(2) == ppo.noise_std_ceiling(7) == pytest.approx(0.15)
+    _rollout(ppo, 6, 10)
+    ppo.storage.returns = torch.randn_like(ppo.storage.values)
+    ppo.storage.advantages = torch.randn_like(ppo.storage.values)
+    std = lambda: ppo.actor.distribution.log_std_param.exp()
+    ppo.update()
+    assert ppo.noise_iteration == 1 and (std() <= ppo.noise_std_ceiling(1) * (1 + 1e-6)).all()
+    with torch.no_grad():
+        ppo.actor.distribution.log_std_param[0] = math.log(0.05)  # learned below every ceiling
+    ppo.update()
+    assert (std() <= 0.15 * (1 + 1e-6)).all() and std()[0] < 0.06
+    off = _ppo("proprio_mlp", 6, 10, learning_rate=1e-3)
+    assert off.noise_std_ceiling(10) is None

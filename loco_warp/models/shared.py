@@ -19,6 +19,9 @@ itself from the actor's carried state, without advancing it.
 
 from __future__ import annotations
 
+import math
+
+import torch
 import torch.nn as nn
 from rsl_rl.algorithms import PPO
 from tensordict import TensorDict
@@ -92,6 +95,15 @@ class SharedValueHead(nn.Module):
         pass
 
 
+def _learned_std(dist) -> float | None:
+    """Mean std of an rsl-rl Gaussian's learned parameter (before any forward pass), None for other outputs."""
+    if getattr(dist, "std_type", None) == "log":
+        return float(dist.log_std_param.exp().mean())
+    if hasattr(dist, "std_param"):
+        return float(dist.std_param.mean())
+    return None
+
+
 class LocoPPO(PPO):
     """rsl-rl PPO whose adaptive learning rate stays in ``[min_learning_rate, max_learning_rate]``.
 
@@ -105,13 +117,46 @@ class LocoPPO(PPO):
     """
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
-                 packed_trajectories: bool = True, **kwargs) -> None:
+                 packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 500,
+                 **kwargs) -> None:
         self._lr_bounds = (min_learning_rate, max_learning_rate)
+        # Exploration-noise ceiling (off when noise_std_final is 0): see anneal_noise().
+        self.noise_std_final, self.noise_std_iterations = float(noise_std_final), int(noise_std_iterations)
+        self.noise_iteration = 0  # updates done; the runner sets it from a checkpoint's iteration on resume
+        self._noise_std_init = _learned_std(getattr(actor, "distribution", None))
         if packed_trajectories and getattr(actor, "is_recurrent", False) and isinstance(actor, TokenModel):
             # rsl-rl builds a plain RolloutStorage before the algorithm; only its mini-batch generator changes
             # (same fields), and only TokenModel actors (and the critics beside them) read the episode starts.
             storage.__class__ = PackedRolloutStorage
         super().__init__(actor, critic, storage, **kwargs)
+
+    def update(self):
+        out = super().update()
+        self.noise_iteration += 1
+        self.anneal_noise()
+        return out
+
+    def noise_std_ceiling(self, iteration: int) -> float | None:
+        """Upper bound of the action noise's std after ``iteration`` updates: log-linear from the initial std to
+        ``noise_std_final`` over ``noise_std_iterations``, then constant; None when annealing is off."""
+        if self.noise_std_final <= 0.0 or self._noise_std_init is None:
+            return None
+        frac = min(1.0, iteration / max(1, self.noise_std_iterations))
+        return self._noise_std_init * (self.noise_std_final / self._noise_std_init) ** frac
+
+    @torch.no_grad()
+    def anneal_noise(self) -> None:
+        """Clamp the learned std to :meth:`noise_std_ceiling` (it may still learn to go lower). Why: in every CPU
+        run the learned std stayed at its initial 0.6 for 1000 iterations, and the gait lived in the sampled
+        actions while the mean action stood; a shrinking ceiling makes the mean carry the behaviour."""
+        bound = self.noise_std_ceiling(self.noise_iteration)
+        dist = getattr(self.actor, "distribution", None)
+        if bound is None or dist is None:
+            return
+        if getattr(dist, "std_type", None) == "log":
+            dist.log_std_param.clamp_(max=math.log(bound))
+        elif hasattr(dist, "std_param"):
+            dist.std_param.clamp_(max=bound)
 
     @property
     def learning_rate(self) -> float:
