@@ -98,9 +98,9 @@ class SharedValueHead(nn.Module):
 def _learned_std(dist) -> float | None:
     """Mean std of an rsl-rl Gaussian's learned parameter (before any forward pass), None for other outputs."""
     if getattr(dist, "std_type", None) == "log":
-        return float(dist.log_std_param.exp().mean())
+        return float(dist.log_std_param.detach().exp().mean())
     if hasattr(dist, "std_param"):
-        return float(dist.std_param.mean())
+        return float(dist.std_param.detach().mean())
     return None
 
 
