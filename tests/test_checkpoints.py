@@ -411,3 +411,21 @@ def test_other_runtime_errors_are_not_reported_as_out_of_memory(thin_env, monkey
     monkeypatch.setattr(runner.env, "step", boom)
     with pytest.raises(RuntimeError, match="illegal memory access"):
         runner.learn(1)
+
+
+def test_noise_ceiling_continues_where_a_resumed_run_stopped(tmp_path):
+    """train.ppo.noise_std_final: a run resumed from iteration 1 applies the ceiling of update 3 at its first
+    update, as an uninterrupted run would (the ceiling is log-linear in the update count)."""
+    root = tmp_path / "logs"
+    noise = ["train.ppo.noise_std_final=0.1", "train.ppo.noise_std_iterations=4", "train.init_noise_std=0.8",
+             "train.ppo.entropy_coef=0.1"]  # the entropy bonus pushes the std up onto the ceiling
+    r = train(*SMALL, *noise, "--max_iterations", "2", "--log_root", str(root))
+    assert r.returncode == 0, r.stderr[-3000:]
+    run = one_run(root)
+    r = train(*SMALL, *noise, "--max_iterations", "1", "--log_root", str(tmp_path / "logs2"), "--checkpoint",
+              os.path.join(run, "model_1.pt"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    ceiling = lambda k: 0.8 * (0.1 / 0.8) ** (k / 4)
+    for path, k in ((os.path.join(run, "model_1.pt"), 2), (os.path.join(one_run(tmp_path / "logs2"), "model_2.pt"), 3)):
+        std = read_checkpoint(path)["actor_state_dict"]["distribution.log_std_param"].exp()
+        assert (std <= ceiling(k) * (1 + 1e-5)).all() and std.max() > ceiling(k + 1), (k, std)
