@@ -36,8 +36,9 @@ class PPOCfg:
     schedule: str = "adaptive"
     """Learning-rate schedule: "adaptive" (KL-based, rsl-rl's: x1.5 / 1.5 per mini-batch to hold desired_kl) or
     "fixed". Adaptive because the mini-batches are 12x the paper's: a fixed 2e-4 would take 12x fewer steps."""
-    desired_kl: float = 0.01
-    """Target KL of the adaptive schedule."""
+    desired_kl: float = 0.02
+    """Target KL of the adaptive schedule (rsl-rl's 0.01 moves the policy half as far per iteration; measured on
+    the CPU with the noise ceiling below, 256 envs x 250 iterations, two seeds: README, fourth session)."""
     max_learning_rate: float = 1e-3
     """Ceiling of the adaptive schedule (rsl-rl's own is 1e-2). An H100 Mamba run reached 1e-2 by iteration 2; by
     iteration 5 its ReLU heads were dead and the policy output a constant action (see LocoPPO)."""
@@ -51,10 +52,11 @@ class PPOCfg:
     """Recurrent policies: mini-batches of whole env rollouts whose state restarts inside the scan at episode
     starts (no padding; :class:`~loco_warp.models.storage.PackedRolloutStorage`), instead of rsl-rl's
     trajectory pieces padded to the rollout length. Same samples and gradients, less work."""
-    noise_std_final: float = 0.0
+    noise_std_final: float = 0.2
     """Ceiling of the action noise's std (pre-tanh) after ``noise_std_iterations`` updates, lowered log-linearly
-    from ``TrainCfg.init_noise_std``; the learned std may go lower. 0 = off (the std is only learned)."""
-    noise_std_iterations: int = 500
+    from ``TrainCfg.init_noise_std``; the learned std may go lower. 0 = off (the std is only learned, and in
+    every run it stayed at its initial value while the mean action stood)."""
+    noise_std_iterations: int = 250
     """Updates over which the noise ceiling falls to ``noise_std_final``."""
 
 
