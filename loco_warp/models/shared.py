@@ -117,7 +117,7 @@ class LocoPPO(PPO):
     """
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
-                 packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 500,
+                 packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
                  **kwargs) -> None:
         self._lr_bounds = (min_learning_rate, max_learning_rate)
         # Exploration-noise ceiling (off when noise_std_final is 0): see anneal_noise().
