@@ -216,12 +216,12 @@ def _profile(name, fn):
 
 def _scan_bench(model, n, b, t, dev):
     """Time of the selective scan alone (one layer, the model's ``scan_impl``) at the rollout and training shapes."""
-    from loco_warp.models.scan import selective_scan
+    from loco_warp.models.scan import auto_impl, selective_scan
 
     layer = model.backbone.layers[0]
     e, n_state = layer.d_inner, layer.d_state
     impl = layer.scan_impl
-    name = impl if impl != "auto" else "fused" if dev.startswith("cuda") else "chunked"  # what "auto" picks
+    name = impl if impl != "auto" else auto_impl(dev.startswith("cuda"), n_state)
     out = {}
     for label, bt, length in (("rollout", n, model.seq_len), ("train", b, t * model.seq_len)):
         xs = [torch.randn(bt, length, e, device=dev), torch.randn(bt, length, e, device=dev),

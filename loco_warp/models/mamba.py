@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .causal_conv import K_CONV, WarpCausalConv
-from .scan import N_STATE, selective_scan
+from .scan import auto_impl, selective_scan
 
 
 class MambaLayer(nn.Module):
@@ -86,9 +86,7 @@ class MambaLayer(nn.Module):
         ``keep [B, L]`` (optional): 0 at tokens where a new episode starts; neither the ssm state nor the conv
         window carries anything across such a token."""
         x_in, z = self.in_proj(h).chunk(2, dim=-1)
-        impl = self.scan_impl
-        if impl == "auto":  # the fused Warp kernels on the GPU; on the single-threaded Warp CPU device torch's loop
-            impl = "fused" if h.is_cuda and self.d_state == N_STATE and self.d_conv == K_CONV else "chunked"
+        impl = auto_impl(h.is_cuda, self.d_state) if self.scan_impl == "auto" else self.scan_impl
         if impl == "fused" and self.d_conv == K_CONV:  # one Warp kernel each way
             xc, new_conv = WarpCausalConv.apply(x_in, conv, self.conv_weight, self.conv_bias, keep)
         else:

@@ -597,15 +597,19 @@ class WarpTiledScan(torch.autograd.Function):
                 gz if ctx.gated else None, None, None)
 
 
+def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
+    """What ``impl="auto"`` runs: the fused Warp kernels on CUDA (H100: fwd+bwd 44 ms vs 64 for "warp"); on the
+    single-threaded Warp CPU device torch's chunked loop is as fast."""
+    return "fused" if is_cuda and n_state == N_STATE and dtype == torch.float32 else "chunked"
+
+
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256):
     """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
     output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
     0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
     backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E)."""
     if impl == "auto":
-        # The fused kernels win on GPU (H100: fwd+bwd 44 ms vs 64 "warp"); on the single-threaded Warp CPU
-        # device torch's chunked loop is as fast.
-        impl = "fused" if u.is_cuda and A.shape[-1] == N_STATE and u.dtype == torch.float32 else "chunked"
+        impl = auto_impl(u.is_cuda, A.shape[-1], u.dtype)
     if impl == "fused":
         return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block)
     if impl == "warp":
