@@ -255,12 +255,13 @@ def _is_run(path: str) -> bool:
 
 
 def find_runs(paths: Sequence[str]) -> list[str]:
-    """Run folders (holding tensorboard event files) named by ``paths`` or found below them, in order."""
+    """Run folders (holding tensorboard event files) named by ``paths`` or found below them, in order; symlinked
+    folders are followed (a folder of links to the runs of a comparison works like one holding the runs)."""
     runs: list[str] = []
     for p in paths:
         if not os.path.isdir(p):
             raise ValueError(f"'{p}' is not a folder")
-        found = [p] if _is_run(p) else sorted(d for d, _, _ in os.walk(p) if _is_run(d))
+        found = [p] if _is_run(p) else sorted(d for d, _, _ in os.walk(p, followlinks=True) if _is_run(d))
         if not found:
             raise ValueError(f"no tensorboard run (events.out.tfevents*) in or below '{p}'")
         runs += [os.path.normpath(r) for r in found if os.path.normpath(r) not in runs]

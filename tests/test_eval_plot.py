@@ -16,6 +16,7 @@ from loco_warp.evaluation import (
     EpisodeRecorder,
     aggregate,
     episode_quotas,
+    find_runs,
     mean_band,
     run_episodes,
     summarize,
@@ -175,6 +176,20 @@ def test_unique_paths_never_reuse_a_name(tmp_path):
                                                                       str(tmp_path / "eval.md")]
     (tmp_path / "eval.md").write_text("x")
     assert unique_paths(str(tmp_path), "eval", [".json", ".md"])[0] == str(tmp_path / "eval_1.json")
+
+
+def test_find_runs_follows_symlinked_run_folders(tmp_path):
+    for name in ("a", "b"):
+        (tmp_path / "runs" / name).mkdir(parents=True)
+        (tmp_path / "runs" / name / "events.out.tfevents.1").write_text("")
+    (tmp_path / "cmp").mkdir()
+    os.symlink(tmp_path / "runs" / "b", tmp_path / "cmp" / "seed_b")
+    (tmp_path / "cmp" / "empty").mkdir()
+    assert find_runs([str(tmp_path / "cmp")]) == [str(tmp_path / "cmp" / "seed_b")]
+    assert find_runs([str(tmp_path / "runs"), str(tmp_path / "runs" / "a")]) == [
+        str(tmp_path / "runs" / n) for n in ("a", "b")]  # each run once, in order
+    with pytest.raises(ValueError, match="no tensorboard run"):
+        find_runs([str(tmp_path / "cmp" / "empty")])
 
 
 def test_mean_band_over_curves_with_different_x():
