@@ -26,9 +26,9 @@ it as part of the decay: no state and no gradient crosses a reset.
   blocks reduce dB and dC over channels token by token (no per-channel terms in memory), and optionally the
   Mamba gate fused in (``z``: returns ``y * SiLU(z)``). H100, 512 x 1560 x 256, fwd + bwd: 43.8 vs 63.6 ms.
 
-With ``z`` the other implementations apply the gate in torch. :func:`selective_scan` picks WarpScan on CUDA
-when ``N == 16`` (the compiled state width), else ChunkedScan; "fused" is opt-in until a full training
-iteration and a learning curve with it are measured on a GPU.
+With ``z`` the other implementations apply the gate in torch. ``impl="auto"`` (:func:`auto_impl`) picks
+WarpTiledScan on CUDA when ``N == 16`` (the compiled state width) and the inputs are fp32, else ChunkedScan
+(also on the CPU, where torch's chunked loop is as fast as the single-threaded Warp CPU kernels).
 """
 
 from __future__ import annotations
