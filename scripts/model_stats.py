@@ -39,10 +39,12 @@ def _obs(n, device, t=None):
 
 
 def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=False,
-           scan_block=256):
+           scan_block=256, scan_chunk=16):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
     if scan_block != 256:
         kw["scan_block"] = scan_block
+    if scan_chunk != 16:
+        kw["scan_chunk"] = scan_chunk
     if amp:
         kw["mixed_precision"] = True
     if checkpoint_layers:
@@ -126,6 +128,8 @@ def main() -> None:
                    help="selective-scan implementation of the Mamba layers")
     p.add_argument("--scan_block", type=positive_int, default=256,
                    help="channels per block of the fused scan's backward (scan_impl fused)")
+    p.add_argument("--scan_chunk", type=positive_int, default=16,
+                   help="tokens between the states the fused scan stores for its backward (scan_impl fused)")
     args = p.parse_args()
     configure_torch()
     if args.policy not in POLICIES:
@@ -139,10 +143,10 @@ def main() -> None:
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
-                           args.layer_checkpointing, args.scan_block)
+                           args.layer_checkpointing, args.scan_block, args.scan_chunk)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
-              "scan_impl": args.scan_impl, "scan_block": args.scan_block,
+              "scan_impl": args.scan_impl, "scan_block": args.scan_block, "scan_chunk": args.scan_chunk,
               "layer_checkpointing": args.layer_checkpointing, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
@@ -234,7 +238,7 @@ def _scan_bench(model, n, b, t, dev):
             req = [x.clone().requires_grad_() for x in xs]
 
             def fwd_bwd(req=req):
-                y, h = selective_scan(*req, impl=impl, block=layer.scan_block)
+                y, h = selective_scan(*req, impl=impl, block=layer.scan_block, chunk=layer.scan_chunk)
                 torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 
             out[f"scan_fwd_bwd_ms_train_{name}"] = _timed(fwd_bwd, dev, 3)

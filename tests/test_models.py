@@ -72,6 +72,30 @@ def test_scans_with_resets_match_float64_reference(impl, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
+@pytest.mark.parametrize("chunk", [1, 4, 5, 64])
+def test_fused_scan_any_chunk_matches_float64_reference(chunk):
+    """The fused scan's stored-state spacing (chunk = SUB, not a multiple of SUB, longer than the sequence)
+    changes memory and recompute, never values or gradients: gate, episode starts, blocks of 4 channels."""
+    L = 37
+    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0)]
+    zz = torch.randn(3, L, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(2)).requires_grad_()
+    keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(4)) > 0.2).double()
+    keep[1, 0] = 0.0
+    y, h = scan_reference(*ref, keep)
+    out = y * torch.nn.functional.silu(zz)
+    g_out, gh = torch.randn_like(out), torch.randn_like(h)
+    g_ref = torch.autograd.grad((out, h), [*ref, zz], (g_out, gh))
+    xs = [x.detach().float().requires_grad_() for x in ref]
+    z32 = zz.detach().float().requires_grad_()
+    out2, h2 = selective_scan(*xs, impl="fused", z=z32, keep=keep.float(), block=4, chunk=chunk)
+    assert (out2.double() - out).abs().max() <= 1e-4 * max(1.0, out.abs().max().item())
+    assert (h2.double() - h).abs().max() <= 1e-4 * max(1.0, h.abs().max().item())
+    for a, b in zip(torch.autograd.grad((out2, h2), [*xs, z32], (g_out.float(), gh.float())), g_ref, strict=True):
+        assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+    with pytest.raises(ValueError, match="chunk must be >= 1"):
+        selective_scan(*xs, impl="fused", chunk=0)
+
+
 @pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 1])
 def test_gated_scan_matches_float64_reference(impl, L):

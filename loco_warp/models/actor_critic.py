@@ -105,6 +105,7 @@ class TokenModel(nn.Module):
         num_heads: int = 4,
         scan_impl: str = "auto",
         scan_block: int = 256,
+        scan_chunk: int = 16,
         checkpoint_layers: bool = False,
         mixed_precision: bool = False,
         activation: str = "elu",
@@ -147,7 +148,8 @@ class TokenModel(nn.Module):
             self.token_norm = nn.LayerNorm(d)
         if backbone == "mamba":
             self.backbone = MambaBackbone(d, num_layers, d_state=d_state, d_conv=d_conv, expand=expand,
-                                          scan_impl=scan_impl, scan_block=scan_block)
+                                          scan_impl=scan_impl, scan_block=scan_block,
+                                          scan_chunk=scan_chunk)
         elif backbone == "transformer":
             layer = nn.TransformerEncoderLayer(d, num_heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
             self.backbone = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)

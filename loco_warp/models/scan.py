@@ -545,30 +545,37 @@ class WarpTiledScan(torch.autograd.Function):
     partial sums per token for torch to add.
 
     With ``z [Bt, L, E]`` (may be a strided view) the Mamba gate is fused too: it returns ``y * SiLU(z)`` and
-    never stores y, SiLU(z) or their product; the backward recomputes y from the states."""
+    never stores y, SiLU(z) or their product; the backward recomputes y from the states.
+
+    ``chunk``: tokens between the states the forward stores for the backward (``ceil(L / chunk) x [Bt, E, N]``
+    fp32). The backward recomputes each state from the last stored one, sub-chunk by sub-chunk of SUB tokens:
+    ``(ceil(chunk / SUB) - 1) / 2 + 1`` extra state advances per token (2.5 at 16, 1 at SUB = 4) for
+    ``16 / chunk`` times the stored states' memory of ``chunk = 16`` (0.8 GB per layer at 512 x 1560 tokens)."""
 
     @staticmethod
-    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256):
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256, chunk: int = CHUNK):
         wp.init()
         bt, L, e = u.shape
         if A.shape[-1] != N_STATE or min(e, block) > 1024:
             raise ValueError(f"the fused scan needs d_state={N_STATE} and <= 1024 channels per block, got "
                              f"{A.shape[-1]}, {min(e, block)}")
+        if chunk < 1:
+            raise ValueError(f"the fused scan's chunk must be >= 1 token, got {chunk}")
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
         zf = None if z is None else z.detach().float()
         keep_t, use_keep = _keep_args(keep, u)
-        n_chunks = (L + CHUNK - 1) // CHUNK
+        n_chunks = (L + chunk - 1) // chunk
         save = bool(ctx.needs_input_grad and any(ctx.needs_input_grad))
         out = torch.empty(bt, L, e, device=u.device)
         h_last = torch.empty(bt, e, N_STATE, device=u.device)
         h_ck = torch.empty(bt, n_chunks if save else 1, e, N_STATE, device=u.device)
         ins = [*(wp.from_torch(x) for x in tensors), wp.from_torch(keep_t), use_keep]
-        outs = [CHUNK, int(save), wp.from_torch(out), wp.from_torch(h_ck), wp.from_torch(h_last)]
+        outs = [chunk, int(save), wp.from_torch(out), wp.from_torch(h_ck), wp.from_torch(h_last)]
         gate = [wp.from_torch(out), 0] if zf is None else [wp.from_torch(zf), 1]  # z: a placeholder if ungated
         _launch(_scan_fwd_kernel, (bt, e), [*ins, *gate, *outs], dev)
         if save:
-            ctx.gated, ctx.use_keep, ctx.block = zf is not None, use_keep, block
+            ctx.gated, ctx.use_keep, ctx.block, ctx.chunk = zf is not None, use_keep, block, chunk
             ctx.save_for_backward(*tensors[:7], h_ck, keep_t, *([zf] if zf is not None else []))
         return out, h_last
 
@@ -590,11 +597,11 @@ class WarpTiledScan(torch.autograd.Function):
                wp.from_torch(z)]
         outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
                 *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part, gz))]
-        _launch_tiled(_scan_bwd_tiled_kernel, [bt, e // block], block, [*ins, int(ctx.gated), CHUNK, *outs],
+        _launch_tiled(_scan_bwd_tiled_kernel, [bt, e // block], block, [*ins, int(ctx.gated), ctx.chunk, *outs],
                       _warp_device(u))
         gB, gC = (gBC[:, :, 0] if gBC.shape[2] == 1 else gBC.sum(2)).split(N_STATE, dim=-1)
         return (gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh,
-                gz if ctx.gated else None, None, None)
+                gz if ctx.gated else None, None, None, None)
 
 
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
@@ -603,15 +610,18 @@ def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
     return "fused" if is_cuda and n_state == N_STATE and dtype == torch.float32 else "chunked"
 
 
-def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256):
+def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256,
+                   chunk: int = CHUNK):
     """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
     output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
     0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
-    backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E)."""
+    backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E). ``chunk``:
+    tokens between the states the fused forward stores for its backward (see :class:`WarpTiledScan`); the
+    other implementations keep ``CHUNK``."""
     if impl == "auto":
         impl = auto_impl(u.is_cuda, A.shape[-1], u.dtype)
     if impl == "fused":
-        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block)
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block, chunk)
     if impl == "warp":
         y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "chunked":
