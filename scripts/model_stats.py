@@ -39,8 +39,10 @@ def _obs(n, device, t=None):
 
 
 def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=False,
-           scan_block=256, scan_chunk=16):
+           scan_block=256, scan_chunk=16, scan_fast_math=False):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
+    if scan_fast_math:
+        kw["scan_fast_math"] = True
     if scan_block != 256:
         kw["scan_block"] = scan_block
     if scan_chunk != 16:
@@ -130,6 +132,8 @@ def main() -> None:
                    help="channels per block of the fused scan's backward (scan_impl fused)")
     p.add_argument("--scan_chunk", type=positive_int, default=16,
                    help="tokens between the states the fused scan stores for its backward (scan_impl fused)")
+    p.add_argument("--scan_fast_math", action="store_true",
+                   help="CUDA fast math (approximate exp/log/division) for the Warp scan kernels")
     args = p.parse_args()
     configure_torch()
     if args.policy not in POLICIES:
@@ -143,10 +147,11 @@ def main() -> None:
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
-                           args.layer_checkpointing, args.scan_block, args.scan_chunk)
+                           args.layer_checkpointing, args.scan_block, args.scan_chunk, args.scan_fast_math)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
               "scan_impl": args.scan_impl, "scan_block": args.scan_block, "scan_chunk": args.scan_chunk,
+              "scan_fast_math": args.scan_fast_math,
               "layer_checkpointing": args.layer_checkpointing, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from loco_warp.models import model_cfgs
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone, MambaLayer
-from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference, selective_scan
+from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference, selective_scan, set_fast_math
 
 
 def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
@@ -94,6 +94,27 @@ def test_fused_scan_any_chunk_matches_float64_reference(chunk):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
     with pytest.raises(ValueError, match="chunk must be >= 1"):
         selective_scan(*xs, impl="fused", chunk=0)
+
+
+def test_scan_fast_math_is_set_by_the_policy_and_keeps_cpu_values():
+    """``scan_fast_math`` of a mamba policy switches the scan module's Warp option (one per process, the last
+    model built sets it); the CPU ignores the option, so the fused scan's values stay those of the reference."""
+    import warp as wp
+
+    def option():
+        return wp.get_module_options("loco_warp.models.scan")["fast_math"]
+
+    try:
+        _model(scan_fast_math=True)
+        assert option() is True
+        ref = _scan_inputs(L=9, bias_shift=1.0)
+        y, h = scan_reference(*ref)
+        y2, h2 = selective_scan(*(x.float() for x in ref), impl="fused")
+        assert (y2.double() - y).abs().max() <= 1e-4 * max(1.0, y.abs().max().item())
+        _model()
+        assert option() is False
+    finally:
+        set_fast_math(False)
 
 
 @pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
@@ -363,10 +384,20 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
 @pytest.mark.parametrize("impl", ["warp", "fused"])
 @pytest.mark.parametrize("shape", [(5, 130, 64), (3, 1560, 256), (2, 65, 256)])  # the training / rollout shapes
-def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape):
-    """The CUDA kernels (gate and episode starts included) against the float64 reference on the CPU."""
+@pytest.mark.parametrize("fast_math", [False, True])
+def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape, fast_math):
+    """The CUDA kernels (gate and episode starts included) against the float64 reference on the CPU, also
+    with CUDA fast math (approximate exp and division)."""
     # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
+    set_fast_math(fast_math)
+    try:
+        _check_cuda_scan(impl, shape)
+    finally:
+        set_fast_math(False)
+
+
+def _check_cuda_scan(impl, shape):
     bt, L, E = shape
     ref = [x.requires_grad_() for x in _scan_inputs(bt=bt, L=L, E=E, bias_shift=1.0)]
     zz = torch.randn(bt, L, 2 * E, dtype=torch.float64).requires_grad_()

@@ -26,6 +26,7 @@ from rsl_rl.utils import resolve_class, unpad_trajectories
 from tensordict import TensorDict
 
 from .mamba import MambaBackbone
+from .scan import set_fast_math
 from .storage import EPISODE_START
 
 ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU}
@@ -106,6 +107,7 @@ class TokenModel(nn.Module):
         scan_impl: str = "auto",
         scan_block: int = 256,
         scan_chunk: int = 16,
+        scan_fast_math: bool = False,
         checkpoint_layers: bool = False,
         mixed_precision: bool = False,
         activation: str = "elu",
@@ -147,6 +149,7 @@ class TokenModel(nn.Module):
             self.mod_emb = nn.Parameter(torch.randn(2, d) * 0.02)  # 0: proprio, 1: vision
             self.token_norm = nn.LayerNorm(d)
         if backbone == "mamba":
+            set_fast_math(scan_fast_math)  # a Warp module option: one setting for the process (see set_fast_math)
             self.backbone = MambaBackbone(d, num_layers, d_state=d_state, d_conv=d_conv, expand=expand,
                                           scan_impl=scan_impl, scan_block=scan_block,
                                           scan_chunk=scan_chunk)

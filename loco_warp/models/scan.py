@@ -449,6 +449,15 @@ def _scan_bwd_tiled_kernel(
     gbias_part[b, e] = gbias_acc
 
 
+def set_fast_math(enabled: bool) -> None:
+    """CUDA fast math for this module's Warp kernels (``--use_fast_math``: approximate exp, log and division,
+    denormals flushed to zero); off by default, ignored on the CPU. It is a Warp module option, so one setting
+    holds for every model of the process, the last one asked for (a change rebuilds the module once, from the
+    kernel cache when it has that variant)."""
+    if wp.get_module_options(__name__).get("fast_math", False) != bool(enabled):
+        wp.set_module_options({"fast_math": bool(enabled)}, module=__name__)
+
+
 def _launch(kernel, dim, inputs, device):
     with wp.ScopedDevice(device):
         stream = wp.stream_from_torch(torch.cuda.current_stream()) if device.startswith("cuda") else None
