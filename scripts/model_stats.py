@@ -39,8 +39,10 @@ def _obs(n, device, t=None):
 
 
 def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=False,
-           scan_block=256, scan_chunk=16, scan_fast_math=False):
+           scan_block=256, scan_chunk=16, scan_fast_math=False, scan_reduce="tile"):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
+    if scan_reduce != "tile":
+        kw["scan_reduce"] = scan_reduce
     if scan_fast_math:
         kw["scan_fast_math"] = True
     if scan_block != 256:
@@ -134,6 +136,8 @@ def main() -> None:
                    help="tokens between the states the fused scan stores for its backward (scan_impl fused)")
     p.add_argument("--scan_fast_math", action="store_true",
                    help="CUDA fast math (approximate exp/log/division) for the Warp scan kernels")
+    p.add_argument("--scan_reduce", default="tile", choices=["tile", "shuffle"],
+                   help="how the fused scan's backward sums dB/dC over channels")
     args = p.parse_args()
     configure_torch()
     if args.policy not in POLICIES:
@@ -147,11 +151,12 @@ def main() -> None:
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
-                           args.layer_checkpointing, args.scan_block, args.scan_chunk, args.scan_fast_math)
+                           args.layer_checkpointing, args.scan_block, args.scan_chunk, args.scan_fast_math,
+                           args.scan_reduce)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
               "scan_impl": args.scan_impl, "scan_block": args.scan_block, "scan_chunk": args.scan_chunk,
-              "scan_fast_math": args.scan_fast_math,
+              "scan_fast_math": args.scan_fast_math, "scan_reduce": args.scan_reduce,
               "layer_checkpointing": args.layer_checkpointing, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
@@ -243,7 +248,8 @@ def _scan_bench(model, n, b, t, dev):
             req = [x.clone().requires_grad_() for x in xs]
 
             def fwd_bwd(req=req):
-                y, h = selective_scan(*req, impl=impl, block=layer.scan_block, chunk=layer.scan_chunk)
+                y, h = selective_scan(*req, impl=impl, block=layer.scan_block, chunk=layer.scan_chunk,
+                                      reduce=layer.scan_reduce)
                 torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 
             out[f"scan_fwd_bwd_ms_train_{name}"] = _timed(fwd_bwd, dev, 3)

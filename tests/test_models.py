@@ -96,6 +96,22 @@ def test_fused_scan_any_chunk_matches_float64_reference(chunk):
         selective_scan(*xs, impl="fused", chunk=0)
 
 
+def test_shuffle_reduction_falls_back_on_the_cpu_and_bad_names_fail():
+    """``reduce="shuffle"`` is CUDA-only: on the CPU the fused scan gives the tile reduction's values and
+    gradients; an unknown reduction is a clear error; the policy kwarg reaches every layer."""
+    ref = [x.float().requires_grad_() for x in _scan_inputs(L=11, bias_shift=1.0)]
+    grads = []
+    for reduce in ("tile", "shuffle"):
+        y, h = selective_scan(*ref, impl="fused", block=4, reduce=reduce)
+        grads.append(torch.autograd.grad((y, h), ref, (torch.ones_like(y), torch.ones_like(h))))
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="unknown reduction 'warp'"):
+        selective_scan(*ref, impl="fused", reduce="warp")
+    model = _model(scan_reduce="shuffle")
+    assert [layer.scan_reduce for layer in model.backbone.layers] == ["shuffle", "shuffle"]
+
+
 def test_scan_fast_math_is_set_by_the_policy_and_keeps_cpu_values():
     """``scan_fast_math`` of a mamba policy switches the scan module's Warp option (one per process, the last
     model built sets it); the CPU ignores the option, so the fused scan's values stay those of the reference."""
@@ -382,12 +398,13 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
-@pytest.mark.parametrize("impl", ["warp", "fused"])
+@pytest.mark.parametrize("impl", ["warp", "fused", "fused_shuffle"])
 @pytest.mark.parametrize("shape", [(5, 130, 64), (3, 1560, 256), (2, 65, 256)])  # the training / rollout shapes
 @pytest.mark.parametrize("fast_math", [False, True])
 def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape, fast_math):
     """The CUDA kernels (gate and episode starts included) against the float64 reference on the CPU, also
-    with CUDA fast math (approximate exp and division)."""
+    with CUDA fast math (approximate exp and division); ``fused_shuffle``: the fused backward's dB/dC
+    reduction by warp shuffles."""
     # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     set_fast_math(fast_math)
@@ -398,6 +415,7 @@ def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape, fast_math):
 
 
 def _check_cuda_scan(impl, shape):
+    impl, reduce = ("fused", "shuffle") if impl == "fused_shuffle" else (impl, "tile")
     bt, L, E = shape
     ref = [x.requires_grad_() for x in _scan_inputs(bt=bt, L=L, E=E, bias_shift=1.0)]
     zz = torch.randn(bt, L, 2 * E, dtype=torch.float64).requires_grad_()
@@ -407,7 +425,7 @@ def _check_cuda_scan(impl, shape):
     gy, gh = torch.randn_like(out), torch.randn_like(h)
     g_ref = torch.autograd.grad((out, h), [*ref, zz], (gy, gh))
     xs = [x.detach().float().cuda().requires_grad_() for x in [*ref, zz]]
-    out2, h2 = selective_scan(*xs[:-1], impl=impl, z=xs[-1][..., E:], keep=keep.float().cuda())
+    out2, h2 = selective_scan(*xs[:-1], impl=impl, z=xs[-1][..., E:], keep=keep.float().cuda(), reduce=reduce)
     g2 = torch.autograd.grad((out2, h2), xs, (gy.float().cuda(), gh.float().cuda()))
     assert (out2.double().cpu() - out).abs().max() <= 1e-4 * max(1.0, out.abs().max().item())
     for a, b in zip(g2, g_ref, strict=True):

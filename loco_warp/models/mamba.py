@@ -27,7 +27,7 @@ from .scan import auto_impl, selective_scan
 
 class MambaLayer(nn.Module):
     def __init__(self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2, scan_impl: str = "auto",
-                 scan_block: int = 256, scan_chunk: int = 16):
+                 scan_block: int = 256, scan_chunk: int = 16, scan_reduce: str = "tile"):
         super().__init__()
         self.d_model, self.d_state, self.d_conv = d_model, d_state, d_conv
         self.d_inner = e = expand * d_model
@@ -35,6 +35,7 @@ class MambaLayer(nn.Module):
         self.scan_impl = scan_impl
         self.scan_block = scan_block  # channels per block of the fused scan's backward
         self.scan_chunk = scan_chunk  # tokens between the states the fused scan stores for its backward
+        self.scan_reduce = scan_reduce  # how the fused backward sums dB/dC over channels (scan.REDUCTIONS)
         self.in_proj = nn.Linear(d_model, 2 * e, bias=False)
         self.conv_weight = nn.Parameter(torch.empty(e, d_conv).uniform_(-1 / math.sqrt(d_conv), 1 / math.sqrt(d_conv)))
         self.conv_bias = nn.Parameter(torch.zeros(e))
@@ -99,7 +100,7 @@ class MambaLayer(nn.Module):
         gated, new_ssm = selective_scan(  # y * SiLU(z)
             *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
             C.float().contiguous(), self.D, ssm.float(), impl=impl, z=z, keep=keep,
-            block=self.scan_block, chunk=self.scan_chunk,
+            block=self.scan_block, chunk=self.scan_chunk, reduce=self.scan_reduce,
         )
         out = self.out_proj(gated)
         return self.norm(out + h), new_ssm, new_conv

@@ -38,6 +38,10 @@ import torch.nn.functional as F
 import warp as wp
 
 CHUNK = 16
+REDUCTIONS = ("tile", "shuffle")
+"""How the fused backward sums dB_t and dC_t over a block's channels each token: ``"tile"``, Warp's
+``tile_sum`` (any device); ``"shuffle"``, a warp reduce-scatter (31 shuffles for the 32 values) and one
+barrier (CUDA, blocks of whole warps; elsewhere it falls back to ``"tile"``)."""
 """Tokens between stored states (memory of the stored states: L / CHUNK x [Bt, E, N])."""
 
 
@@ -334,6 +338,46 @@ def _advance(h: _vec, a: _vec, d: float, x: float, kp: float, Bm: wp.array3d[wp.
     return out
 
 
+_SHUFFLE_REDUCE = """
+#if defined(__CUDA_ARCH__)
+    // Block sum of the 32 floats of v, one result per component: a reduce-scatter within each warp (31
+    // shuffles; after the step of offset o a lane keeps the half of its values whose index has bit o equal to
+    // its own, so lane l ends with the warp's sum of component l), then the warps' sums through shared memory.
+    // Two buffers by token parity: the next token's writes cannot race this token's reads (one sync a token).
+    __shared__ float part[2][32][32];
+    const int lane = tid & 31, warp = tid >> 5, nwarps = nthreads >> 5;
+    float w[32];
+    #pragma unroll
+    for (int i = 0; i < 32; ++i) w[i] = v[i];
+    #pragma unroll
+    for (int o = 16; o >= 1; o >>= 1) {
+        const bool up = (lane & o) != 0;
+        #pragma unroll
+        for (int i = 0; i < o; ++i) {
+            const float send = up ? w[i] : w[i + o];
+            const float keep = up ? w[i + o] : w[i];
+            w[i] = keep + __shfl_xor_sync(0xffffffffu, send, o);
+        }
+    }
+    part[parity][warp][lane] = w[0];
+    __syncthreads();
+    if (warp == 0) {
+        float acc = 0.0f;
+        for (int k = 0; k < nwarps; ++k) acc += part[parity][k][lane];
+        out[base + lane] = acc;
+    }
+#endif
+"""
+
+
+@wp.func_native(_SHUFFLE_REDUCE)
+def _shuffle_reduce_bc(v: _vec_bc, tid: int, nthreads: int, parity: int, out: wp.array[wp.float32], base: int):
+    """CUDA only (a no-op elsewhere): ``out[base + i] = sum over the block's threads of v[i]``, i < 32, for a
+    block of ``nthreads`` (a multiple of 32, at most 1024) threads; ``tid``: the thread's index in the block.
+    Every thread of the block must call it (a barrier inside)."""
+    ...
+
+
 @wp.kernel(enable_backward=False)
 def _scan_bwd_tiled_kernel(
     u: wp.array3d[wp.float32],
@@ -358,6 +402,8 @@ def _scan_bwd_tiled_kernel(
     gD_part: wp.array2d[wp.float32],
     gbias_part: wp.array2d[wp.float32],
     gz: wp.array3d[wp.float32],
+    shuffle: int,
+    gBC_flat: wp.array[wp.float32],
 ):
     """The whole backward sweep in one launch: one block per (batch row, group of block_dim channels), one thread
     per channel.
@@ -437,7 +483,12 @@ def _scan_bwd_tiled_kernel(
                         gx += g_h * d * b_n
                         ga[n] += g_h * da * d * h_prev
                         g[n] = g_h * da
-                    wp.tile_store(gBC[b, t], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(grp,))
+                    if shuffle != 0:  # CUDA: warp shuffles (the same for every thread of the block)
+                        n_grp = gBC.shape[2]
+                        _shuffle_reduce_bc(v, lane, wp.block_dim(), t % 2, gBC_flat,
+                                           ((b * L + t) * n_grp + grp) * (2 * N_STATE))
+                    else:
+                        wp.tile_store(gBC[b, t], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(grp,))
                     g_pre = gdelta / (1.0 + wp.exp(-pre))
                     gdt[b, t, e] = g_pre
                     gbias_acc += g_pre
@@ -559,10 +610,13 @@ class WarpTiledScan(torch.autograd.Function):
     ``chunk``: tokens between the states the forward stores for the backward (``ceil(L / chunk) x [Bt, E, N]``
     fp32). The backward recomputes each state from the last stored one, sub-chunk by sub-chunk of SUB tokens:
     ``(ceil(chunk / SUB) - 1) / 2 + 1`` extra state advances per token (2.5 at 16, 1 at SUB = 4) for
-    ``16 / chunk`` times the stored states' memory of ``chunk = 16`` (0.8 GB per layer at 512 x 1560 tokens)."""
+    ``16 / chunk`` times the stored states' memory of ``chunk = 16`` (0.8 GB per layer at 512 x 1560 tokens).
+
+    ``reduce``: how those per-token sums over the block's channels run (:data:`REDUCTIONS`)."""
 
     @staticmethod
-    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256, chunk: int = CHUNK):
+    def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256, chunk: int = CHUNK,
+                reduce: str = "tile"):
         wp.init()
         bt, L, e = u.shape
         if A.shape[-1] != N_STATE or min(e, block) > 1024:
@@ -570,6 +624,8 @@ class WarpTiledScan(torch.autograd.Function):
                              f"{A.shape[-1]}, {min(e, block)}")
         if chunk < 1:
             raise ValueError(f"the fused scan's chunk must be >= 1 token, got {chunk}")
+        if reduce not in REDUCTIONS:
+            raise ValueError(f"unknown reduction '{reduce}' of the fused scan; available: {', '.join(REDUCTIONS)}")
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
         zf = None if z is None else z.detach().float()
@@ -585,6 +641,7 @@ class WarpTiledScan(torch.autograd.Function):
         _launch(_scan_fwd_kernel, (bt, e), [*ins, *gate, *outs], dev)
         if save:
             ctx.gated, ctx.use_keep, ctx.block, ctx.chunk = zf is not None, use_keep, block, chunk
+            ctx.reduce = reduce
             ctx.save_for_backward(*tensors[:7], h_ck, keep_t, *([zf] if zf is not None else []))
         return out, h_last
 
@@ -606,11 +663,13 @@ class WarpTiledScan(torch.autograd.Function):
                wp.from_torch(z)]
         outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
                 *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part, gz))]
-        _launch_tiled(_scan_bwd_tiled_kernel, [bt, e // block], block, [*ins, int(ctx.gated), ctx.chunk, *outs],
-                      _warp_device(u))
+        # warp shuffles need whole warps and CUDA; the tile reduction runs anywhere
+        shuffle = int(ctx.reduce == "shuffle" and u.is_cuda and block % 32 == 0)
+        _launch_tiled(_scan_bwd_tiled_kernel, [bt, e // block], block,
+                      [*ins, int(ctx.gated), ctx.chunk, *outs, shuffle, wp.from_torch(gBC.view(-1))], _warp_device(u))
         gB, gC = (gBC[:, :, 0] if gBC.shape[2] == 1 else gBC.sum(2)).split(N_STATE, dim=-1)
         return (gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh,
-                gz if ctx.gated else None, None, None, None)
+                gz if ctx.gated else None, None, None, None, None)
 
 
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
@@ -620,17 +679,18 @@ def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
 
 
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256,
-                   chunk: int = CHUNK):
+                   chunk: int = CHUNK, reduce: str = "tile"):
     """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
     output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
     0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
     backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E). ``chunk``:
     tokens between the states the fused forward stores for its backward (see :class:`WarpTiledScan`); the
-    other implementations keep ``CHUNK``."""
+    other implementations keep ``CHUNK``. ``reduce``: how the fused backward sums dB/dC over a block's channels
+    (:data:`REDUCTIONS`)."""
     if impl == "auto":
         impl = auto_impl(u.is_cuda, A.shape[-1], u.dtype)
     if impl == "fused":
-        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block, chunk)
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block, chunk, reduce)
     if impl == "warp":
         y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "chunked":
