@@ -38,11 +38,11 @@ import torch.nn.functional as F
 import warp as wp
 
 CHUNK = 16
+"""Tokens between stored states (memory of the stored states: L / CHUNK x [Bt, E, N])."""
 REDUCTIONS = ("tile", "shuffle")
 """How the fused backward sums dB_t and dC_t over a block's channels each token: ``"tile"``, Warp's
 ``tile_sum`` (any device); ``"shuffle"``, a warp reduce-scatter (31 shuffles for the 32 values) and one
 barrier (CUDA, blocks of whole warps; elsewhere it falls back to ``"tile"``)."""
-"""Tokens between stored states (memory of the stored states: L / CHUNK x [Bt, E, N])."""
 
 
 def scan_reference(u, dt, dt_bias, A, B, C, D, h0, keep=None):
