@@ -279,3 +279,8 @@ def _check_policy_kwargs(train: TrainCfg) -> None:
     for key in train.policy_kwargs:
         if key not in known:
             raise UserError(f"unknown config field 'train.policy_kwargs.{key}' (model arguments: {', '.join(known)})")
+    from .models.scan import REDUCTIONS
+
+    reduce = train.policy_kwargs.get("scan_reduce", "tile")
+    if reduce not in REDUCTIONS:
+        raise UserError(f"train.policy_kwargs.scan_reduce must be one of {', '.join(REDUCTIONS)}, got {reduce!r}")

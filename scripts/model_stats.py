@@ -28,6 +28,7 @@ from tensordict import TensorDict
 
 from loco_warp.cli import UserError, positive_int, run_main
 from loco_warp.models import POLICIES, SharedValueHead, model_cfgs
+from loco_warp.models.scan import REDUCTIONS
 from loco_warp.runner import configure_torch
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl
 
@@ -136,7 +137,7 @@ def main() -> None:
                    help="tokens between the states the fused scan stores for its backward (scan_impl fused)")
     p.add_argument("--scan_fast_math", action="store_true",
                    help="CUDA fast math (approximate exp/log/division) for the Warp scan kernels")
-    p.add_argument("--scan_reduce", default="tile", choices=["tile", "shuffle"],
+    p.add_argument("--scan_reduce", default="tile", choices=list(REDUCTIONS),
                    help="how the fused scan's backward sums dB/dC over channels")
     args = p.parse_args()
     configure_torch()

@@ -51,6 +51,7 @@ def test_valid_edge_values_pass():
     ("env.no_such_field=3", ["env.no_such_field"]),                     # caught by cli.apply_override
     ("env.rewards.bogus=3", ["env.rewards.bogus", "RewardTerm", "3"]),  # a new dict entry of the wrong kind
     ("train.policy_kwargs.bogus=3", ["train.policy_kwargs.bogus", "d_model"]),
+    ("train.policy_kwargs.scan_reduce=warp", ["train.policy_kwargs.scan_reduce", "tile, shuffle", "'warp'"]),
     ("env.rewards.nosuch.weight=2", ["unknown config field 'env.rewards.nosuch.weight'"]),  # missing dict key
 ])
 def test_unknown_fields(assignment, needles):

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .causal_conv import K_CONV, WarpCausalConv
-from .scan import auto_impl, selective_scan
+from .scan import REDUCTIONS, auto_impl, selective_scan
 
 
 class MambaLayer(nn.Module):
@@ -35,6 +35,8 @@ class MambaLayer(nn.Module):
         self.scan_impl = scan_impl
         self.scan_block = scan_block  # channels per block of the fused scan's backward
         self.scan_chunk = scan_chunk  # tokens between the states the fused scan stores for its backward
+        if scan_reduce not in REDUCTIONS:  # checked here too: on the CPU the fused scan never runs to check it
+            raise ValueError(f"unknown scan_reduce '{scan_reduce}'; available: {', '.join(REDUCTIONS)}")
         self.scan_reduce = scan_reduce  # how the fused backward sums dB/dC over channels (scan.REDUCTIONS)
         self.in_proj = nn.Linear(d_model, 2 * e, bias=False)
         self.conv_weight = nn.Parameter(torch.empty(e, d_conv).uniform_(-1 / math.sqrt(d_conv), 1 / math.sqrt(d_conv)))
