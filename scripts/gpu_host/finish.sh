@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# usage: bash scripts/gpu_host/finish.sh [EPISODES]   (run from the repository root)
+set -uo pipefail
+source "$(dirname "$0")/env.sh"
+for p in /tmp/runs/*.pid; do [ -e "$p" ] && kill "$(cat "$p")" 2>/dev/null; done
+sleep 3
+for d in /tmp/runs/*/; do
+  [ -d "$d" ] || continue
+  newest=$(ls "$d"model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
+  [ -n "$newest" ] || continue
+  out=/tmp/evals/$(basename "$d")
+  mkdir -p "$out"
+  python scripts/evaluate.py --checkpoint "$newest" --episodes "${1:-256}" --num_envs 256 --seed 0 --out "$out" \
+    2>&1 | tail -15
+done
+[ -n "${OUT:-}" ] && [ -d /tmp/evals ] && tar -czf "$OUT/eval.tgz" /tmp/evals && ls -la "$OUT/eval.tgz"
