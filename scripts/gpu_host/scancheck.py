@@ -1,0 +1,37 @@
+"""CUDA scan kernels against the float64 reference, without pytest (the GPU host has none):
+the checks of tests/test_models.py::test_cuda_warp_scan_matches_reference, every impl x shape x fast_math.
+Run from the repository root: python scripts/gpu_host/scancheck.py; exit status 1 when any check fails."""
+
+import os
+import sys
+import types
+
+sys.path.insert(0, os.getcwd())
+try:
+    import pytest  # noqa: F401
+except ImportError:  # the test module only needs pytest's decorators at import time
+    stub = types.ModuleType("pytest")
+    stub.mark = types.SimpleNamespace(parametrize=lambda *a, **k: (lambda f: f), skipif=lambda *a, **k: (lambda f: f))
+    stub.fixture = lambda *a, **k: (a[0] if a and callable(a[0]) else (lambda f: f))
+    sys.modules["pytest"] = stub
+
+import torch  # noqa: E402
+
+from loco_warp.models.scan import set_fast_math  # noqa: E402
+from tests.test_models import _check_cuda_scan  # noqa: E402
+
+torch.backends.cuda.matmul.allow_tf32 = False
+failed = 0
+for fast_math in (False, True):
+    set_fast_math(fast_math)
+    for impl in ("warp", "fused", "fused_shuffle"):
+        for shape in ((5, 130, 64), (3, 1560, 256), (2, 65, 256)):
+            try:
+                _check_cuda_scan(impl, shape)
+                verdict = "PASS"
+            except AssertionError as e:
+                verdict, failed = f"FAIL {e}", failed + 1
+            print(f"scancheck fast_math={fast_math} impl={impl} shape={shape}: {verdict}", flush=True)
+set_fast_math(False)
+print(f"scancheck: {failed} failed")
+sys.exit(1 if failed else 0)
