@@ -1,0 +1,56 @@
+"""Compile the Warp CUDA kernels of a training run ahead of time, on a machine without a GPU (NVRTC needs none),
+into the Warp kernel cache, so a fresh GPU machine loads them instead of compiling (~3 min on an H100 host).
+
+    python scripts/gpu_host/aot.py --arch 90 [--part K/N] -- --task thin_obstacle --num_envs 4 --max_iterations 1
+
+runs scripts/train.py with the given arguments on the CPU (every Warp module the run uses gets loaded), then
+compiles each loaded module for sm_<arch>. ``--part K/N`` compiles every N-th module starting at K (N processes
+in parallel). Ship the cache's sm_<arch> entries with ``tar`` and point ``WARP_CACHE_PATH`` at them there.
+"""
+
+import argparse
+import runpy
+import sys
+import time
+
+p = argparse.ArgumentParser()
+p.add_argument("--arch", type=int, default=90)
+p.add_argument("--part", default="0/1")
+args, rest = p.parse_known_args()
+rest = rest[1:] if rest[:1] == ["--"] else rest
+k, n = (int(v) for v in args.part.split("/"))
+
+sys.argv = ["scripts/train.py", "--device", "cpu", *rest]
+try:
+    runpy.run_path("scripts/train.py", run_name="__main__")
+except SystemExit:
+    pass
+
+import warp as wp  # noqa: E402
+from warp._src import context  # noqa: E402
+
+mods = sorted(context.user_modules.items())
+done = 0
+for i, (name, module) in enumerate(mods):
+    if i % n != k or not module.kernels:
+        continue
+    t = time.time()
+    try:
+        wp.compile_aot_module(module, arch=args.arch)
+        done += 1
+        print(f"aot {i}/{len(mods)} {name}: {time.time() - t:.1f} s", flush=True)
+    except Exception as e:  # noqa: BLE001 - report and go on with the next module
+        print(f"aot {i}/{len(mods)} {name}: FAILED {type(e).__name__}: {e}", flush=True)
+print(f"aot: {done} modules compiled for sm_{args.arch}")
+
+# The scan kernels run with launch-time block sizes and an optional fast-math build, each its own binary.
+scan = context.user_modules.get("loco_warp.models.scan")
+if scan is not None:
+    for block_dim in (64, 256):
+        for fast_math in (False, True):
+            if k != 0:
+                break
+            wp.set_module_options({"block_dim": block_dim, "fast_math": fast_math}, module="loco_warp.models.scan")
+            t = time.time()
+            wp.compile_aot_module(scan, arch=args.arch)
+            print(f"aot loco_warp.models.scan block_dim={block_dim} fast_math={fast_math}: {time.time() - t:.1f} s")
