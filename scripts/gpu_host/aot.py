@@ -9,6 +9,7 @@ in parallel). Ship the cache's sm_<arch> entries with ``tar`` and point ``WARP_C
 """
 
 import argparse
+import contextlib
 import runpy
 import sys
 import time
@@ -21,10 +22,8 @@ rest = rest[1:] if rest[:1] == ["--"] else rest
 k, n = (int(v) for v in args.part.split("/"))
 
 sys.argv = ["scripts/train.py", "--device", "cpu", *rest]
-try:
+with contextlib.suppress(SystemExit):
     runpy.run_path("scripts/train.py", run_name="__main__")
-except SystemExit:
-    pass
 
 import warp as wp  # noqa: E402
 from warp._src import context  # noqa: E402
@@ -39,7 +38,7 @@ for i, (name, module) in enumerate(mods):
         wp.compile_aot_module(module, arch=args.arch)
         done += 1
         print(f"aot {i}/{len(mods)} {name}: {time.time() - t:.1f} s", flush=True)
-    except Exception as e:  # noqa: BLE001 - report and go on with the next module
+    except Exception as e:
         print(f"aot {i}/{len(mods)} {name}: FAILED {type(e).__name__}: {e}", flush=True)
 print(f"aot: {done} modules compiled for sm_{args.arch}")
 

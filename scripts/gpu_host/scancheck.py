@@ -15,10 +15,10 @@ except ImportError:  # the test module only needs pytest's decorators at import 
     stub.fixture = lambda *a, **k: (a[0] if a and callable(a[0]) else (lambda f: f))
     sys.modules["pytest"] = stub
 
-import torch  # noqa: E402
+import torch
 
-from loco_warp.models.scan import set_fast_math  # noqa: E402
-from tests.test_models import _check_cuda_scan  # noqa: E402
+from loco_warp.models.scan import set_fast_math
+from tests.test_models import _check_cuda_scan
 
 torch.backends.cuda.matmul.allow_tf32 = False
 failed = 0
