@@ -81,6 +81,7 @@ class LocoEnv(VecEnv):
         self.default_joint_pos = torch.tensor(robot.default_joint_pos, device=dev)
         self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
         self.common_step_counter = 0
+        self._last_inertial_step: int | None = None  # control step of the last mass/inertia redraw
         self.actions = torch.zeros(n, self.num_actions, device=dev)
 
         cc = cfg.camera
@@ -432,8 +433,15 @@ class LocoEnv(VecEnv):
         self.motor_friction = sel(u(dr.motor_friction, n), self.motor_friction)
         self.motor_strength = sel(u(dr.motor_strength, n), self.motor_strength)
         self.friction = sel(u(dr.friction, n), self.friction)
-        self.mass_scale = sel(u(dr.mass_scale, n, b), self.mass_scale)
-        self.inertia_scale = sel(u(dr.inertia_scale, n, b), self.inertia_scale)
+        # Mass and inertia: at most one redraw per inertial_interval steps (the solver's set_const is costly).
+        step = self.common_step_counter
+        redraw = self._last_inertial_step is None or step - self._last_inertial_step >= dr.inertial_interval
+        inertial = mask if redraw else torch.zeros_like(mask)
+        if redraw:
+            self._last_inertial_step = step
+        isel = lambda new, old: torch.where(inertial.view(-1, 1), new, old)
+        self.mass_scale = isel(u(dr.mass_scale, n, b), self.mass_scale)
+        self.inertia_scale = isel(u(dr.inertia_scale, n, b), self.inertia_scale)
         steps = torch.round(u(dr.latency, n) / self.control_dt).long().clamp(0, self.max_delay)
         self.delay = sel(steps, self.delay)
         j = self.num_actions
@@ -446,6 +454,7 @@ class LocoEnv(VecEnv):
             mass_scale=self.mass_scale,
             inertia_scale=self.inertia_scale,
             friction=self.friction,
+            inertial_mask=inertial,
         )
 
     # ------------------------------------------------------------------------------------------

@@ -92,7 +92,7 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
                 "salt_min": NON_NEGATIVE, "salt_max": NON_NEGATIVE},
     DomainRandCfg: {"kp": NON_NEGATIVE, "kd": NON_NEGATIVE, "inertia_scale": POSITIVE, "friction": NON_NEGATIVE,
                     "mass_scale": POSITIVE, "motor_friction": NON_NEGATIVE, "motor_strength": POSITIVE,
-                    "latency": NON_NEGATIVE},
+                    "latency": NON_NEGATIVE, "inertial_interval": AT_LEAST_ONE},
     ObstacleCfg: {"num_obstacles": NON_NEGATIVE, "thickness": POSITIVE, "wall_length": POSITIVE, "height": POSITIVE,
                   "pole_fraction": UNIT, "yaw_range": NON_NEGATIVE, "density": UNIT,
                   "density_ramp_iterations": NON_NEGATIVE, "speed": NON_NEGATIVE, "clear_radius": NON_NEGATIVE,

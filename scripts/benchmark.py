@@ -7,10 +7,11 @@ iteration on a CPU (about 2 minutes on 2 cores). Prints each measurement as it s
 
 Measures, in one run on one device: (1) physics alone, (2) physics + depth rendering (the simulator's ceiling),
 (3) the rollout policy step alone (PPO's act: actor sample + value, num_envs envs, carried state), (4) the full
-env step with the deterministic policy, (5) the PPO update alone (all epochs and mini-batches over one rollout),
-(6) a full PPO iteration (rollout of num_steps_per_env steps + update), and the iteration's share of the
-physics + depth ceiling. Prints a table and a JSON line. A benchmark, not a test: run it on the machine you
-want figures for.
+env step with the deterministic policy, (4b) the same with 1% of the envs reset every step (a training rollout
+resets envs on almost every step; the first steps of a benchmark reset none), (5) the PPO update alone (all
+epochs and mini-batches over one rollout), (6) a full PPO iteration (rollout of num_steps_per_env steps +
+update), and the iteration's share of the physics + depth ceiling. Prints a table and a JSON line. A
+benchmark, not a test: run it on the machine you want figures for.
 """
 
 from __future__ import annotations
@@ -30,7 +31,9 @@ from loco_warp.env import resolve_device
 from loco_warp.runner import build_configs, make_env, make_runner
 
 _KEYS = {"physics": "physics", "physics+depth": "physics_depth", "rollout policy step": "rollout_policy_step",
-         "env step + policy": "env_step_policy", "PPO update": "ppo_update", "PPO iteration": "ppo_iteration"}
+         "env step + policy": "env_step_policy",
+         "env step + policy + 1% resets": "env_step_policy_resets", "PPO update": "ppo_update",
+         "PPO iteration": "ppo_iteration"}
 
 
 def _sync(device: str) -> None:
@@ -97,6 +100,15 @@ def main() -> None:
     rows["rollout policy step"] = _rate(act, args.steps, n, dev, "rollout policy step")
     runner.alg.eval_mode()
     rows["env step + policy"] = _rate(env_step, args.steps, n, dev, "env step + policy")
+    n_reset = max(1, n // 100)
+
+    def env_step_resets():
+        mask = torch.zeros(n, dtype=torch.bool, device=dev)
+        mask[torch.randperm(n, device=dev)[:n_reset]] = True
+        env._reset_envs(mask)  # what env.step does for its done envs
+        env_step()
+
+    rows["env step + policy + 1% resets"] = _rate(env_step_resets, args.steps, n, dev, "env step + policy + 1% resets")
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
@@ -127,9 +139,9 @@ def main() -> None:
     peak_gib = torch.cuda.max_memory_allocated(torch.device(dev)) / 2**30 if dev.startswith("cuda") else None
     print(f"\n{env_cfg.task} | {n} envs | {name} | policy {train_cfg.policy} | build {build_s:.1f} s"
           + (f" | torch peak {peak_gib:.1f} GiB" if peak_gib is not None else ""))
-    print(f"{'measurement':<20} {'env-steps/s':>14} {'ms / call':>12}")
+    print(f"{'measurement':<30} {'env-steps/s':>14} {'ms / call':>12}")
     for k, (rate, ms) in rows.items():
-        print(f"{k:<20} {rate:>14,.0f} {ms:>12.2f}")
+        print(f"{k:<30} {rate:>14,.0f} {ms:>12.2f}")
     share = rows["PPO iteration"][0] / rows["physics+depth"][0] if "PPO iteration" in rows else None
     if share is not None:
         print(f"PPO iteration at {100 * share:.1f}% of the physics + depth ceiling")

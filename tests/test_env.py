@@ -100,6 +100,26 @@ def test_domain_randomization_in_range(env):
     assert torch.allclose(mu, env.friction[:, None].expand_as(mu))
 
 
+def test_mass_and_inertia_are_redrawn_at_most_once_per_interval():
+    """Mass/inertia redraws (each one a solver set_const over all worlds) are rate-limited; gains are not."""
+    env = make_env("thin_obstacle", 4, camera__enabled=False, domain_rand__inertial_interval=3)
+    one = torch.tensor([True, False, False, False])
+    mass, inertia, kp = env.mass_scale.clone(), env.inertia_scale.clone(), env.kp.clone()
+    env._reset_envs(one)  # same control step as the initial reset: gains redrawn, mass and inertia kept
+    assert torch.equal(env.mass_scale, mass) and torch.equal(env.inertia_scale, inertia)
+    assert env.kp[0] != kp[0] and torch.equal(env.kp[1:], kp[1:])
+    env.common_step_counter += 3
+    env._reset_envs(one)  # the interval has passed: env 0 redrawn, the others untouched
+    assert (env.mass_scale[0] != mass[0]).all() and (env.inertia_scale[0] != inertia[0]).all()
+    assert torch.equal(env.mass_scale[1:], mass[1:]) and torch.equal(env.inertia_scale[1:], inertia[1:])
+    assert torch.allclose(env.sim._body_mass, env.sim.nominal_mass * env.mass_scale, rtol=1e-5)
+    mass = env.mass_scale.clone()
+    env.cfg.domain_rand.inertial_interval = 1
+    env.common_step_counter += 1
+    env._reset_envs(one)
+    assert (env.mass_scale[0] != mass[0]).all()
+
+
 def test_nan_env_is_reset_and_counted(env):
     env.step(torch.zeros(4, 12))
     env.sim.joint_qd[2, 7] = float("nan")
