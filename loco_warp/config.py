@@ -75,13 +75,13 @@ class DomainRandCfg:
     """Multiplier of the drive gains and of the torque limit."""
     latency: tuple[float, float] = (0.0, 0.04)
     """Sensor latency of proprioception and depth, quantized to whole control steps [s]."""
-    inertial_interval: int = 24
-    """Fewest control steps between two redraws of link mass and inertia [steps]. Changing them makes the
-    solver recompute its mass-dependent constants for every world (MuJoCo's set_const: about as costly as a
-    physics step, measured on the CPU), so at most one step in ``inertial_interval`` redraws them, for the
-    envs that reset on it; envs that reset on other steps keep the draw of their previous episode. Every
-    episode still runs with fixed, randomly drawn values; all other parameters are redrawn at every reset.
-    1 = redraw at every reset."""
+    inertial_interval: int = 1
+    """Fewest control steps between two redraws of link mass and inertia [steps]; 1 (default) = at every reset.
+    Changing them makes the solver recompute its mass-dependent constants for every world (MuJoCo's set_const,
+    about as costly as a physics step on the CPU), so with K > 1 at most one step in K redraws them, for the
+    envs that reset on it, and envs that reset on other steps keep the draw of their previous episode (every
+    episode still runs with fixed, randomly drawn values). A speed lever, not the default: one CPU run with
+    K = 24 learned worse (README)."""
 
 
 @dataclass(kw_only=True)

@@ -435,7 +435,8 @@ class LocoEnv(VecEnv):
         self.friction = sel(u(dr.friction, n), self.friction)
         # Mass and inertia: at most one redraw per inertial_interval steps (the solver's set_const is costly).
         step = self.common_step_counter
-        redraw = self._last_inertial_step is None or step - self._last_inertial_step >= dr.inertial_interval
+        last = self._last_inertial_step
+        redraw = dr.inertial_interval <= 1 or last is None or step - last >= dr.inertial_interval
         inertial = mask if redraw else torch.zeros_like(mask)
         if redraw:
             self._last_inertial_step = step

@@ -114,8 +114,7 @@ def test_mass_and_inertia_are_redrawn_at_most_once_per_interval():
     assert torch.equal(env.mass_scale[1:], mass[1:]) and torch.equal(env.inertia_scale[1:], inertia[1:])
     assert torch.allclose(env.sim._body_mass, env.sim.nominal_mass * env.mass_scale, rtol=1e-5)
     mass = env.mass_scale.clone()
-    env.cfg.domain_rand.inertial_interval = 1
-    env.common_step_counter += 1
+    env.cfg.domain_rand.inertial_interval = 1  # the default: every reset redraws, even twice on one step
     env._reset_envs(one)
     assert (env.mass_scale[0] != mass[0]).all()
 
