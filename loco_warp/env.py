@@ -437,12 +437,10 @@ class LocoEnv(VecEnv):
         step = self.common_step_counter
         last = self._last_inertial_step
         redraw = dr.inertial_interval <= 1 or last is None or step - last >= dr.inertial_interval
-        inertial = mask if redraw else torch.zeros_like(mask)
         if redraw:
             self._last_inertial_step = step
-        isel = lambda new, old: torch.where(inertial.view(-1, 1), new, old)
-        self.mass_scale = isel(u(dr.mass_scale, n, b), self.mass_scale)
-        self.inertia_scale = isel(u(dr.inertia_scale, n, b), self.inertia_scale)
+            self.mass_scale = sel(u(dr.mass_scale, n, b), self.mass_scale)
+            self.inertia_scale = sel(u(dr.inertia_scale, n, b), self.inertia_scale)
         steps = torch.round(u(dr.latency, n) / self.control_dt).long().clamp(0, self.max_delay)
         self.delay = sel(steps, self.delay)
         j = self.num_actions
@@ -455,7 +453,7 @@ class LocoEnv(VecEnv):
             mass_scale=self.mass_scale,
             inertia_scale=self.inertia_scale,
             friction=self.friction,
-            inertial_mask=inertial,
+            inertial=redraw,
         )
 
     # ------------------------------------------------------------------------------------------

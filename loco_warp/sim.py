@@ -352,12 +352,12 @@ class Simulation:
         mass_scale: torch.Tensor,
         inertia_scale: torch.Tensor,
         friction: torch.Tensor,
-        inertial_mask: torch.Tensor | None = None,
+        inertial: bool = True,
     ) -> None:
-        """Write per-env drive gains ``[N, 12]``, torque limits ``[N, 12]`` and robot-geom friction ``[N]`` for
-        the worlds in ``mask``, and link mass/inertia scales ``[N, B]`` for those in ``inertial_mask`` (default
-        ``mask``; an all-False one leaves them as they are), then notify the solver once. Mass and inertia make the
-        solver recompute its mass-dependent constants for all worlds (set_const), the costly part."""
+        """Write per-env drive gains ``[N, 12]``, torque limits ``[N, 12]``, robot-geom friction ``[N]`` and, if
+        ``inertial``, link mass/inertia scales ``[N, B]`` for the worlds in ``mask``, then notify the solver once.
+        Mass and inertia make the solver recompute its mass-dependent constants for all worlds (set_const), the
+        costly part."""
         m = mask[:, None]
         d = self.qd_idx
         self._dof_ke_full[:, d] = torch.where(m, kp, self._dof_ke_full[:, d])
@@ -367,11 +367,10 @@ class Simulation:
         mu = friction[:, None].expand_as(rs).to(self._shape_mu.dtype)
         self._shape_mu[rs] = torch.where(m, mu, self._shape_mu[rs])
         flags = newton.ModelFlags.SHAPE_PROPERTIES | newton.ModelFlags.JOINT_DOF_FORCE_PROPERTIES
-        im = (mask if inertial_mask is None else inertial_mask)[:, None]
-        if bool(im.any()):
-            self._body_mass[:] = torch.where(im, self.nominal_mass * mass_scale, self._body_mass)
+        if inertial:
+            self._body_mass[:] = torch.where(m, self.nominal_mass * mass_scale, self._body_mass)
             self._body_inertia[:] = torch.where(
-                im[..., None, None], self.nominal_inertia * inertia_scale[..., None, None], self._body_inertia
+                m[..., None, None], self.nominal_inertia * inertia_scale[..., None, None], self._body_inertia
             )
             flags |= newton.ModelFlags.BODY_INERTIAL_PROPERTIES
         self.solver.notify_model_changed(flags)
