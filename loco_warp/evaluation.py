@@ -272,7 +272,8 @@ def read_run(run_dir: str) -> dict:
     """A run's learning curves: ``{"task", "policy", "name", "curves": {tag: (env_steps, seconds, values)}}``.
 
     The x axes: env-steps = (iteration + 1) * num_envs * num_steps_per_env (from ``config.json``; a resumed run
-    counts from its parent's iterations), seconds = wall-clock since this run's tensorboard writer started.
+    counts from its parent's iterations), seconds = wall-clock since this run's tensorboard writer started, plus,
+    for a resumed run, the training wall-clock its checkpoint carried (``config.json``'s ``resumed_from``).
     """
     from tensorboard.backend.event_processing.event_accumulator import SCALARS, EventAccumulator
 
@@ -292,6 +293,8 @@ def read_run(run_dir: str) -> dict:
     except ValueError:
         start = None
     tags = set(acc.Tags().get("scalars", []))
+    resumed = cfg.get("resumed_from") if isinstance(cfg.get("resumed_from"), dict) else None
+    offset = float(resumed.get("wall_clock_s", 0.0)) if resumed else 0.0
     curves = {}
     for tag in CURVES:
         if tag not in tags:
@@ -299,12 +302,48 @@ def read_run(run_dir: str) -> dict:
         events = acc.Scalars(tag)
         t0 = start if start is not None else events[0].wall_time
         steps = np.array([(e.step + 1) * per_iteration for e in events], dtype=np.float64)
-        secs = np.array([e.wall_time - t0 for e in events], dtype=np.float64)
+        secs = np.array([e.wall_time - t0 + offset for e in events], dtype=np.float64)
         vals = np.array([e.value for e in events], dtype=np.float64)
         order = np.argsort(steps, kind="stable")
         curves[tag] = (steps[order], secs[order], vals[order])
     return {"dir": run_dir, "task": cfg.get("task", "?"), "policy": cfg.get("policy", "?"),
-            "name": os.path.basename(os.path.normpath(run_dir)), "curves": curves}
+            "name": os.path.basename(os.path.normpath(run_dir)), "curves": curves, "resumed_from": resumed,
+            "per_iteration": per_iteration}
+
+
+def chain_runs(runs: Sequence[dict]) -> list[dict]:
+    """Join each resumed run to the run it resumed from (``resumed_from["run"]`` = that run's folder name) when
+    both are given, so a training continued over several sessions is one curve: the parent's points up to the
+    resumed iteration, then the child's. Runs without a given parent are returned as they are, in order."""
+    by_name = {r["name"]: r for r in runs}
+    parent_of = {r["name"]: r["resumed_from"]["run"] for r in runs
+                 if r.get("resumed_from") and r["resumed_from"].get("run") in by_name
+                 and r["resumed_from"]["run"] != r["name"]}
+    out = []
+    for r in runs:
+        if r["name"] in parent_of:
+            continue  # drawn as part of its root's chain
+        chain, seen = r, {r["name"]}
+        while True:
+            kids = [k for k, p in parent_of.items() if p == chain["name"] and k not in seen]
+            if not kids:
+                break
+            kid = by_name[kids[0]]
+            seen.add(kid["name"])
+            cut = (int(kid["resumed_from"].get("iteration", 0)) + 1) * kid["per_iteration"]
+            curves = {}
+            for tag in set(chain["curves"]) | set(kid["curves"]):
+                parts = []
+                if tag in chain["curves"]:  # the parent up to the resumed iteration...
+                    x, t, v = chain["curves"][tag]
+                    parts.append((x[x <= cut], t[x <= cut], v[x <= cut]))
+                if tag in kid["curves"]:  # ...then the resumed run
+                    x, t, v = kid["curves"][tag]
+                    parts.append((x[x > cut], t[x > cut], v[x > cut]))
+                curves[tag] = tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+            chain = {**chain, "curves": curves, "chained": chain.get("chained", [chain["name"]]) + [kid["name"]]}
+        out.append(chain)
+    return out
 
 
 def group_runs(runs: Sequence[dict], by: str = "policy") -> dict[str, list[dict]]:

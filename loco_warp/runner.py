@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 
 from .cli import (
     TrainingError,
@@ -165,13 +166,17 @@ def loco_runner_class():
             self.iteration_callbacks.append(LocoRunner._check_policy_finite)
             self.iteration_callbacks.append(LocoRunner._log_rollout_health)
             self._blind_warned = False
+            self.wall_clock_offset = 0.0
+            """Training wall-clock [s] of the runs this one resumed from (a checkpoint's ``infos["wall_clock_s"]``)."""
+            self._learn_t0 = time.time()
 
         # --- checkpoints -------------------------------------------------------------------------------
         def save(self, path: str, infos: dict | None = None) -> None:
             it = self.current_learning_iteration
             saved = self.alg.save()
             saved["iter"] = it
-            saved["infos"] = {**(infos or {}), "curriculum": curriculum_state(self.env)}
+            saved["infos"] = {**(infos or {}), "curriculum": curriculum_state(self.env),
+                              "wall_clock_s": self.wall_clock_offset + time.time() - self._learn_t0}
             atomic_save(saved, path, iteration=it)
             prune_checkpoints(os.path.dirname(os.path.abspath(path)), self.keep_checkpoints)
             self.logger.save_model(path, it)  # type: ignore[arg-type]
@@ -216,12 +221,15 @@ def loco_runner_class():
                 if hasattr(self.alg, "noise_iteration"):  # the noise ceiling continues where the run was
                     self.alg.noise_iteration = ckpt["iter"] + 1
             infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
+            if load_iteration and isinstance(infos.get("wall_clock_s"), (int, float)):
+                self.wall_clock_offset = float(infos["wall_clock_s"])  # a resumed run's clock goes on
             if cfg.get("curriculum") and isinstance(infos.get("curriculum"), dict):
                 restore_curriculum(self.env, infos["curriculum"])
             return infos
 
         # --- training ----------------------------------------------------------------------------------
         def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+            self._learn_t0 = time.time()
             try:
                 super().learn(num_learning_iterations, init_at_random_ep_len=init_at_random_ep_len)
             except Exception as e:
@@ -303,7 +311,10 @@ def loco_runner_class():
     return LocoRunner
 
 
-def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg) -> None:
+def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from: dict | None = None) -> None:
+    """Write ``config.json``: the resolved configs, observation shapes and, for a resumed run, ``resumed_from``
+    (``checkpoint`` path, parent ``run`` folder name, ``iteration``, training ``wall_clock_s`` up to it), which
+    lets :func:`~loco_warp.evaluation.chain_runs` draw a run continued over several sessions as one curve."""
     obs = env.get_observations()
     data = {
         "task": env_cfg.task,
@@ -314,6 +325,8 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg) -> None:
         "train": to_dict(train_cfg),
         "rsl_rl": to_dict(rsl_cfg),
     }
+    if resumed_from:
+        data["resumed_from"] = resumed_from
     with open(os.path.join(log_dir, "config.json"), "w") as f:
         json.dump(data, f, indent=2)
 

@@ -7,7 +7,9 @@ panels (mean episode return, mean distance [m], mean episode length [steps], fal
 curves_env_steps.png against env-steps ((iteration + 1) x num_envs x num_steps_per_env) and
 curves_wall_clock.png against wall-clock since each run's start. With --group policy (default) runs of the same
 task and policy (seeds) are drawn as their mean with a +- std band; --group run draws every run on its own.
---out defaults to the folder the runs have in common; existing files are kept (curves_env_steps_1.png, ...).
+A run resumed with train.py --checkpoint from another given run is drawn as that run's continuation (its
+env-steps and training wall-clock go on from the checkpoint). --out defaults to the folder the runs have in
+common; existing files are kept (curves_env_steps_1.png, ...).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from loco_warp.cli import UserError, _Parser, run_main
-from loco_warp.evaluation import find_runs, group_runs, plot_curves, read_run, unique_paths
+from loco_warp.evaluation import chain_runs, find_runs, group_runs, plot_curves, read_run, unique_paths
 
 
 def main() -> None:
@@ -30,9 +32,12 @@ def main() -> None:
                    help="policy: mean +- std over the runs of one task and policy; run: one curve per run")
     args = p.parse_args()
     try:
-        runs = [read_run(r) for r in find_runs(args.runs)]
+        runs = chain_runs([read_run(r) for r in find_runs(args.runs)])
     except ValueError as e:
         raise UserError(str(e)) from None
+    for r in runs:
+        if len(r.get("chained", [])) > 1:
+            print(f"{r['name']}: one curve of the resumed runs {' -> '.join(r['chained'])}")
     empty = [r["dir"] for r in runs if not r["curves"]]
     for d in empty:
         print(f"note: no episode statistics logged yet in {d}")

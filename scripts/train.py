@@ -65,7 +65,14 @@ def main() -> None:
         if not existed and os.path.isdir(log_dir) and not os.listdir(log_dir):
             os.rmdir(log_dir)  # leave no empty run folder behind a refused start
         raise
-    save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg)
+    resumed_from = None
+    if ckpt is not None:
+        infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
+        resumed_from = {"checkpoint": os.path.abspath(resume_path),
+                        "run": os.path.basename(os.path.dirname(os.path.abspath(resume_path))),
+                        "iteration": runner.current_learning_iteration,
+                        "wall_clock_s": float(infos.get("wall_clock_s", 0.0))}
+    save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg, resumed_from)
     print(f"task {spec.name} | {env.num_envs} envs on {env.device} | policy {train_cfg.policy} | logs {log_dir}")
     runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
 

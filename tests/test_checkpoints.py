@@ -4,6 +4,7 @@ weights-only loading and its refusals, determinism per seed, GPU out-of-memory a
 from __future__ import annotations
 
 import glob
+import json
 import os
 import shutil
 import subprocess
@@ -158,6 +159,11 @@ def test_resume_skips_a_truncated_newest_checkpoint_and_restores_state_in_a_new_
     per_iteration = adam_step(a2) - adam_step(a1)
     assert per_iteration > 0 and adam_step(b3) == adam_step(a2) + per_iteration  # Adam state continued
     assert b3["infos"]["curriculum"]["common_step_counter"] == 4 * STEPS  # the obstacle ramp continued
+    assert b3["infos"]["wall_clock_s"] > a2["infos"]["wall_clock_s"] > a1["infos"]["wall_clock_s"] > 0  # clock too
+    with open(os.path.join(new[0], "config.json")) as f:
+        resumed = json.load(f)["resumed_from"]
+    assert resumed == {"checkpoint": os.path.join(run, "model_2.pt"), "run": os.path.basename(run), "iteration": 2,
+                       "wall_clock_s": a2["infos"]["wall_clock_s"]}
     assert files_of(run) == before  # the old run is left exactly as it was
 
 

@@ -15,9 +15,11 @@ from conftest import run_script as run
 from loco_warp.evaluation import (
     EpisodeRecorder,
     aggregate,
+    chain_runs,
     episode_quotas,
     find_runs,
     mean_band,
+    read_run,
     run_episodes,
     summarize,
     unique_paths,
@@ -190,6 +192,39 @@ def test_find_runs_follows_symlinked_run_folders(tmp_path):
         str(tmp_path / "runs" / n) for n in ("a", "b")]  # each run once, in order
     with pytest.raises(ValueError, match="no tensorboard run"):
         find_runs([str(tmp_path / "cmp" / "empty")])
+
+
+def _fake_run(path, iterations, value, resumed_from=None):
+    """A run folder with config.json and an event file logging ``Episode/return = value + it`` per iteration."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    os.makedirs(path)
+    cfg = {"task": "thin_obstacle", "policy": "mamba", "env": {"num_envs": 4}, "rsl_rl": {"num_steps_per_env": 24}}
+    if resumed_from:
+        cfg["resumed_from"] = resumed_from
+    with open(os.path.join(path, "config.json"), "w") as f:
+        json.dump(cfg, f)
+    w = SummaryWriter(log_dir=str(path))
+    for it in iterations:
+        w.add_scalar("Episode/return", value + it, it)
+    w.close()
+
+
+def test_a_resumed_run_continues_its_parents_curve(tmp_path):
+    _fake_run(tmp_path / "a", range(0, 6), 0.0)  # iterations 0..5, checkpoint at 3, machine lost after 5
+    # (a's points after the checkpoint were not carried into b, so the chain drops them)
+    _fake_run(tmp_path / "b", range(4, 8), 100.0,  # resumed from model_3.pt: goes on at iteration 4
+              {"run": "a", "iteration": 3, "wall_clock_s": 500.0, "checkpoint": "a/model_3.pt"})
+    _fake_run(tmp_path / "c", range(0, 2), 7.0)  # unrelated
+    b = read_run(str(tmp_path / "b"))
+    assert b["curves"]["Episode/return"][1].min() >= 500.0  # its clock goes on from the checkpoint's
+    runs = chain_runs([read_run(str(tmp_path / n)) for n in ("a", "b", "c")])
+    assert [r["name"] for r in runs] == ["a", "c"] and runs[0]["chained"] == ["a", "b"]
+    x, t, v = runs[0]["curves"]["Episode/return"]
+    assert (x / 96).tolist() == [1, 2, 3, 4, 5, 6, 7, 8]  # (iteration + 1) x 4 envs x 24 steps, each once
+    assert v.tolist() == [0, 1, 2, 3, 104, 105, 106, 107]  # a's points to iteration 3, then b's
+    assert t[4] >= 500.0 and np.all(np.diff(t) >= 0)
+    assert chain_runs([b])[0]["curves"]["Episode/return"][2].tolist() == [104, 105, 106, 107]  # alone
 
 
 def test_mean_band_over_curves_with_different_x():
