@@ -30,6 +30,10 @@ class SimCfg:
     """Constraint-row capacity per world."""
     use_graph: bool = True
     """Capture the substep loop in a Warp graph (CUDA graph on GPU, Warp CPU graph on CPU)."""
+    graph_notify: bool = True
+    """Replay the solver's model-change notifications (the resets' domain randomization) from captured graphs
+    instead of launching their ~540 kernels (a set_const over all worlds) one by one from Python. Measured on
+    the CPU, 8 envs: 17.5 ms eager, 1.3 ms replayed, identical constants. Needs ``use_graph``."""
 
 
 @dataclass(kw_only=True)

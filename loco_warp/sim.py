@@ -8,6 +8,7 @@ world -1. All per-world data is exposed as zero-copy torch views shaped ``[N, ..
 from __future__ import annotations
 
 import math
+import sys
 
 import mujoco_warp
 import newton
@@ -259,6 +260,8 @@ class Simulation:
         self.camera_mount = camera_mount_transform(robot)
 
         self.graph = None
+        self._notify_graphs: dict[int, object] = {}
+        """Captured ``notify_model_changed`` per flags value (:meth:`_notify`)."""
         self._step_physics()  # first call JIT-compiles kernels; capture afterwards
         self.joint_q[:] = self.default_joint_q
         self.joint_qd.zero_()
@@ -340,7 +343,35 @@ class Simulation:
         return self._shape_xf[idx], self._shape_scale[idx]
 
     def notify_shapes(self) -> None:
-        self.solver.notify_model_changed(newton.ModelFlags.SHAPE_PROPERTIES)
+        self._notify(newton.ModelFlags.SHAPE_PROPERTIES)
+
+    def _notify(self, flags: int) -> None:
+        """``solver.notify_model_changed(flags)``. With ``sim.use_graph`` and ``sim.graph_notify`` the first call
+        with these flags runs eagerly (it compiles kernels and runs Newton's host-side checks, which a capture
+        skips) and is captured; later calls replay the graph. The notification recomputes the solver's model
+        from Newton's model arrays, which stay at fixed addresses, for every world, so a replay does what an
+        eager call does (a reset with mass/inertia changes launches ~540 kernels: set_const)."""
+        sc = self.cfg.sim
+        if not (sc.use_graph and sc.graph_notify):
+            self.solver.notify_model_changed(flags)
+            return
+        key = int(flags)
+        if key in self._notify_graphs:
+            graph = self._notify_graphs[key]
+            if graph is None:  # its capture failed once: eager from then on
+                self.solver.notify_model_changed(flags)
+            else:
+                wp.capture_launch(graph)
+            return
+        self.solver.notify_model_changed(flags)
+        try:
+            with wp.ScopedCapture(device=self.device) as capture:  # records (on CUDA, without running it again)
+                self.solver.notify_model_changed(flags)
+            self._notify_graphs[key] = capture.graph
+        except Exception as e:  # e.g. a CUDA device without a memory pool (set_const allocates temporaries)
+            print(f"warning: sim.graph_notify: could not capture the solver's model-change notification "
+                  f"({str(e).splitlines()[0] if str(e) else type(e).__name__}); notifying eagerly", file=sys.stderr)
+            self._notify_graphs[key] = None
 
     def set_physics_params(
         self,
@@ -373,4 +404,4 @@ class Simulation:
                 m[..., None, None], self.nominal_inertia * inertia_scale[..., None, None], self._body_inertia
             )
             flags |= newton.ModelFlags.BODY_INERTIAL_PROPERTIES
-        self.solver.notify_model_changed(flags)
+        self._notify(flags)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from conftest import make_env
 from rsl_rl.env import VecEnv
@@ -117,6 +118,29 @@ def test_mass_and_inertia_are_redrawn_at_most_once_per_interval():
     env.cfg.domain_rand.inertial_interval = 1  # the default: every reset redraws, even twice on one step
     env._reset_envs(one)
     assert (env.mass_scale[0] != mass[0]).all()
+
+
+def test_replayed_model_notifications_equal_eager_ones():
+    """sim.graph_notify: the resets' solver notifications (set_const over all worlds) replayed from captured
+    graphs give the same solver constants and the same trajectories as eager notifications."""
+    envs = [make_env("thin_obstacle", 4, camera__enabled=False, sim__graph_notify=g) for g in (True, False)]
+    mjw = [e.sim.solver.mjw_model for e in envs]
+    names = ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0", "actuator_acc0",
+             "actuator_gainprm", "geom_friction")
+    gen = torch.Generator().manual_seed(0)
+    for step in range(6):
+        actions = torch.rand(4, 12, generator=gen) * 2 - 1
+        mask = torch.rand(4, generator=gen) < 0.5
+        for e in envs:
+            e._reset_envs(mask)  # new masses, inertias, gains and friction for the envs in mask
+            e.step(actions)
+        for k in names:
+            a, b = (getattr(m, k).numpy() for m in mjw)
+            assert np.array_equal(a, b), (step, k)
+        assert torch.equal(envs[0].sim.joint_q, envs[1].sim.joint_q), step
+    assert len(envs[0].sim._notify_graphs) >= 1 and all(g is not None for g in envs[0].sim._notify_graphs.values())
+    assert not envs[1].sim._notify_graphs
+    assert not np.array_equal(mjw[0].dof_invweight0.numpy()[0], mjw[0].dof_invweight0.numpy()[1])  # per world
 
 
 def test_nan_env_is_reset_and_counted(env):
