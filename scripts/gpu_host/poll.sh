@@ -11,7 +11,7 @@ for log in /tmp/runs/*.log; do
   state=dead; kill -0 "$(cat /tmp/runs/$name.pid 2>/dev/null)" 2>/dev/null && state=alive
   echo "=== $name ($state)"
   sed 's/\x1b\[[0-9;]*m//g' "$log" | grep -E "Learning iteration|Mean reward|Mean episode length|distance:|fall:|Iteration time|Total time|Error|error" | tail -9
-  sed 's/\x1b\[[0-9;]*m//g' "$log" | grep -iE "traceback|error" | tail -3
+  sed 's/\x1b\[[0-9;]*m//g' "$log" | grep -iE "traceback|error|warning" | sort | uniq -c | tail -4
 done
 nvidia-smi --query-gpu=name,memory.used,utilization.gpu --format=csv,noheader 2>/dev/null
 [ -n "${OUT:-}" ] || exit 0
