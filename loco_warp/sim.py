@@ -365,7 +365,9 @@ class Simulation:
             return
         self.solver.notify_model_changed(flags)
         try:
-            with wp.ScopedCapture(device=self.device) as capture:  # records (on CUDA, without running it again)
+            # The eager call loaded every module it needs: no force-load of all of Warp's modules (a fresh GPU
+            # machine would compile ones never launched). On CUDA the capture records without running again.
+            with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 self.solver.notify_model_changed(flags)
             self._notify_graphs[key] = capture.graph
         except Exception as e:  # e.g. a CUDA device without a memory pool (set_const allocates temporaries)
