@@ -18,14 +18,14 @@ nvidia-smi --query-gpu=name,memory.used,utilization.gpu --format=csv,noheader 2>
 files=()
 for d in /tmp/runs/*/; do
   [ -d "$d" ] || continue
-  newest=$(ls "$d"model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
+  newest=$(ls "$d"model_*.pt 2>/dev/null | sed -E "s/.*model_([0-9]+)\.pt$/\1 &/" | sort -n | tail -1 | cut -d" " -f2-)
   [ -n "$newest" ] && files+=("$newest")
   for f in "$d"model_*.pt; do
     [ -e "$f" ] || continue
     n=$(basename "$f" .pt); n=${n#model_}
     [ $(( n % 50 )) -eq 0 ] && [ "$f" != "$newest" ] && files+=("$f")
   done
-  files+=($(ls "$d"config.json "$d"events.* "$d"*.json 2>/dev/null))
+  files+=($(ls "$d"events.* "$d"*.json 2>/dev/null))
 done
 files+=(/tmp/runs/*.log)
 [ ${#files[@]} -gt 0 ] && tar -czf "$OUT/pack.tgz" "${files[@]}" 2>/dev/null && ls -la "$OUT/pack.tgz"
