@@ -126,7 +126,7 @@ def test_replayed_model_notifications_equal_eager_ones():
     envs = [make_env("thin_obstacle", 4, camera__enabled=False, sim__graph_notify=g) for g in (True, False)]
     mjw = [e.sim.solver.mjw_model for e in envs]
     names = ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0", "actuator_acc0",
-             "actuator_gainprm", "geom_friction")
+             "actuator_gainprm", "geom_friction", "geom_pos", "geom_quat", "geom_size")
     gen = torch.Generator().manual_seed(0)
     for step in range(6):
         actions = torch.rand(4, 12, generator=gen) * 2 - 1
