@@ -166,8 +166,9 @@ def loco_runner_class():
             self.iteration_callbacks.append(LocoRunner._check_policy_finite)
             self.iteration_callbacks.append(LocoRunner._log_rollout_health)
             self._blind_warned = False
+            # Training wall-clock [s] of the runs this one resumed from (a checkpoint's infos["wall_clock_s"]);
+            # checkpoints store it plus the time since this run's learn() started.
             self.wall_clock_offset = 0.0
-            """Training wall-clock [s] of the runs this one resumed from (a checkpoint's ``infos["wall_clock_s"]``)."""
             self._learn_t0 = time.time()
 
         # --- checkpoints -------------------------------------------------------------------------------

@@ -260,8 +260,7 @@ class Simulation:
         self.camera_mount = camera_mount_transform(robot)
 
         self.graph = None
-        self._notify_graphs: dict[int, object] = {}
-        """Captured ``notify_model_changed`` per flags value (:meth:`_notify`)."""
+        self._notify_graphs: dict[int, object] = {}  # captured notify_model_changed per flags value (_notify)
         self._step_physics()  # first call JIT-compiles kernels; capture afterwards
         self.joint_q[:] = self.default_joint_q
         self.joint_qd.zero_()
