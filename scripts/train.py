@@ -67,11 +67,10 @@ def main() -> None:
         raise
     resumed_from = None
     if ckpt is not None:
-        infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
         resumed_from = {"checkpoint": os.path.abspath(resume_path),
                         "run": os.path.basename(os.path.dirname(os.path.abspath(resume_path))),
                         "iteration": runner.current_learning_iteration,
-                        "wall_clock_s": float(infos.get("wall_clock_s", 0.0))}
+                        "wall_clock_s": runner.wall_clock_offset}  # restored by load_into_runner
     save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg, resumed_from)
     print(f"task {spec.name} | {env.num_envs} envs on {env.device} | policy {train_cfg.policy} | logs {log_dir}")
     runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)

@@ -1,4 +1,5 @@
 # Sourced by the GPU host helpers: the staged wheels (/tmp/site) and this checkout on the path.
+source "$(dirname "${BASH_SOURCE[0]}")/lib.sh"
 export PYTHONPATH=/tmp/site:$PWD
 export PYTHONUNBUFFERED=1
 mkdir -p /tmp/runs

@@ -6,7 +6,7 @@ for p in /tmp/runs/*.pid; do [ -e "$p" ] && kill "$(cat "$p")" 2>/dev/null; done
 sleep 3
 for d in /tmp/runs/*/; do
   [ -d "$d" ] || continue
-  newest=$(ls "$d"model_*.pt 2>/dev/null | sed -E "s/.*model_([0-9]+)\.pt$/\1 &/" | sort -n | tail -1 | cut -d" " -f2-)
+  newest=$(newest_ckpt "$d")
   [ -n "$newest" ] || continue
   out=/tmp/evals/$(basename "$d")
   mkdir -p "$out"

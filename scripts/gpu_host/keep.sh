@@ -4,13 +4,14 @@
 # usage: bash scripts/gpu_host/keep.sh FILES_AT/pack.tgz [DEST]   (run from the repository root; DEST
 # defaults to ../gpu/runs, outside the checkout; an existing DEST/<run> is extended, never overwritten)
 set -euo pipefail
+source "$(dirname "$0")/lib.sh"
 pack=$1; dest=${2:-../gpu/runs}
 mkdir -p "$dest"
 tar -xzkf "$pack" -C "$dest" 2>/dev/null || true   # -k: keep files already there
 for d in "$dest"/tmp/runs/*/; do
   [ -d "$d" ] || continue
   name=$(basename "$d")
-  newest=$(ls "$d"model_*.pt 2>/dev/null | sed -E "s/.*model_([0-9]+)\.pt$/\1 &/" | sort -n | tail -1 | cut -d" " -f2-)
+  newest=$(newest_ckpt "$d")
   [ -n "$newest" ] || continue
   mkdir -p ".gpuckpt/$name"
   cp -n "$newest" "$d"config.json ".gpuckpt/$name/" 2>/dev/null || true

@@ -18,7 +18,7 @@ nvidia-smi --query-gpu=name,memory.used,utilization.gpu --format=csv,noheader 2>
 files=()
 for d in /tmp/runs/*/; do
   [ -d "$d" ] || continue
-  newest=$(ls "$d"model_*.pt 2>/dev/null | sed -E "s/.*model_([0-9]+)\.pt$/\1 &/" | sort -n | tail -1 | cut -d" " -f2-)
+  newest=$(newest_ckpt "$d")
   [ -n "$newest" ] && files+=("$newest")
   for f in "$d"model_*.pt; do
     [ -e "$f" ] || continue
