@@ -279,8 +279,15 @@ def _check_policy_kwargs(train: TrainCfg) -> None:
     for key in train.policy_kwargs:
         if key not in known:
             raise UserError(f"unknown config field 'train.policy_kwargs.{key}' (model arguments: {', '.join(known)})")
-    from .models.scan import REDUCTIONS
+    from .models.scan import REDUCTIONS, STATE_SPLITS
 
     reduce = train.policy_kwargs.get("scan_reduce", "tile")
     if reduce not in REDUCTIONS:
         raise UserError(f"train.policy_kwargs.scan_reduce must be one of {', '.join(REDUCTIONS)}, got {reduce!r}")
+    split = train.policy_kwargs.get("scan_state_split", 1)
+    if split not in STATE_SPLITS:
+        raise UserError(f"train.policy_kwargs.scan_state_split must be one of {STATE_SPLITS}, got {split!r}")
+    regs = train.policy_kwargs.get("scan_max_registers", 0)
+    if not (isinstance(regs, int) and (regs == 0 or 32 <= regs <= 255)):
+        raise UserError(f"train.policy_kwargs.scan_max_registers must be 0 (the compiler's choice) or 32..255, "
+                        f"got {regs!r}")

@@ -28,7 +28,7 @@ from tensordict import TensorDict
 
 from loco_warp.cli import UserError, positive_int, run_main
 from loco_warp.models import POLICIES, SharedValueHead, model_cfgs
-from loco_warp.models.scan import REDUCTIONS
+from loco_warp.models.scan import REDUCTIONS, STATE_SPLITS
 from loco_warp.runner import configure_torch
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl
 
@@ -40,8 +40,13 @@ def _obs(n, device, t=None):
 
 
 def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=False,
-           scan_block=256, scan_chunk=16, scan_fast_math=False, scan_reduce="tile"):
+           scan_block=256, scan_chunk=16, scan_fast_math=False, scan_reduce="tile", scan_state_split=1,
+           scan_max_registers=0):
     kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
+    if scan_state_split != 1:
+        kw["scan_state_split"] = scan_state_split
+    if scan_max_registers:
+        kw["scan_max_registers"] = scan_max_registers
     if scan_reduce != "tile":
         kw["scan_reduce"] = scan_reduce
     if scan_fast_math:
@@ -139,6 +144,10 @@ def main() -> None:
                    help="CUDA fast math (approximate exp/log/division) for the Warp scan kernels")
     p.add_argument("--scan_reduce", default="tile", choices=list(REDUCTIONS),
                    help="how the fused scan's backward sums dB/dC over channels")
+    p.add_argument("--scan_state_split", type=int, default=1, choices=list(STATE_SPLITS),
+                   help="passes of the fused scan's backward over the 16 states (fewer registers per thread)")
+    p.add_argument("--scan_max_registers", type=int, default=0, choices=[0, *range(32, 256)], metavar="{0,32..255}",
+                   help="register cap per thread of the fused scan's backward (32..255; 0: the compiler's choice)")
     args = p.parse_args()
     configure_torch()
     if args.policy not in POLICIES:
@@ -153,11 +162,12 @@ def main() -> None:
           flush=True)
     actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
                            args.layer_checkpointing, args.scan_block, args.scan_chunk, args.scan_fast_math,
-                           args.scan_reduce)
+                           args.scan_reduce, args.scan_state_split, args.scan_max_registers)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
               "scan_impl": args.scan_impl, "scan_block": args.scan_block, "scan_chunk": args.scan_chunk,
               "scan_fast_math": args.scan_fast_math, "scan_reduce": args.scan_reduce,
+              "scan_state_split": args.scan_state_split, "scan_max_registers": args.scan_max_registers,
               "layer_checkpointing": args.layer_checkpointing, "device": name, "num_envs": n}
     report["params_actor"] = sum(x.numel() for x in actor.parameters())
     report["params_critic"] = sum(x.numel() for x in critic.parameters())
@@ -250,7 +260,8 @@ def _scan_bench(model, n, b, t, dev):
 
             def fwd_bwd(req=req):
                 y, h = selective_scan(*req, impl=impl, block=layer.scan_block, chunk=layer.scan_chunk,
-                                      reduce=layer.scan_reduce)
+                                      reduce=layer.scan_reduce, split=layer.scan_state_split,
+                                      max_registers=layer.scan_max_registers)
                 torch.autograd.backward((y, h), (torch.ones_like(y), torch.ones_like(h)))
 
             out[f"scan_fwd_bwd_ms_train_{name}"] = _timed(fwd_bwd, dev, 3)

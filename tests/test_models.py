@@ -96,6 +96,46 @@ def test_fused_scan_any_chunk_matches_float64_reference(chunk):
         selective_scan(*xs, impl="fused", chunk=0)
 
 
+@pytest.mark.parametrize("split", [2, 4])
+def test_fused_scan_state_split_matches_float64_reference_and_unsplit_values(split):
+    """The fused backward in passes over the states (``split``: N_STATE / split per pass; fewer registers a
+    thread) gives the gradients of the float64 reference, and within float rounding those of one pass: gate,
+    episode starts, blocks of 4 channels (two groups), a chunk that is not a multiple of SUB."""
+    L = 29
+    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0, seed=5)]
+    zz = torch.randn(3, L, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(6)).requires_grad_()
+    keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(7)) > 0.2).double()
+    keep[2, 0] = 0.0
+    y, h = scan_reference(*ref, keep)
+    out = y * torch.nn.functional.silu(zz)
+    g_out, gh = torch.randn_like(out), torch.randn_like(h)
+    g_ref = torch.autograd.grad((out, h), [*ref, zz], (g_out, gh))
+    grads = {}
+    for s in (1, split):
+        xs = [x.detach().float().requires_grad_() for x in ref]
+        z32 = zz.detach().float().requires_grad_()
+        out2, h2 = selective_scan(*xs, impl="fused", z=z32, keep=keep.float(), block=4, chunk=5, split=s)
+        assert (out2.double() - out).abs().max() <= 1e-4 * max(1.0, out.abs().max().item())
+        grads[s] = torch.autograd.grad((out2, h2), [*xs, z32], (g_out.float(), gh.float()))
+        for a, b in zip(grads[s], g_ref, strict=True):
+            assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
+    for a, b in zip(grads[split], grads[1], strict=True):  # same math, sums over states in another order
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-5 * max(1.0, b.abs().max().item()))
+    with pytest.raises(ValueError, match="state_split must be one of"):
+        selective_scan(*xs, impl="fused", split=3)
+    with pytest.raises(ValueError, match="max_registers must be in 32..255"):
+        _model(scan_max_registers=16)
+    if split == 4:  # a register cap is CUDA's (__maxnreg__): on the CPU the capped kernel gives the same values
+        model = _model(scan_state_split=4, scan_max_registers=128)
+        assert [(layer.scan_state_split, layer.scan_max_registers) for layer in model.backbone.layers] == [(4, 128)] * 2
+        xs = [x.detach().float().requires_grad_() for x in ref]
+        z32 = zz.detach().float().requires_grad_()
+        out3, h3 = selective_scan(*xs, impl="fused", z=z32, keep=keep.float(), block=4, chunk=5, split=4,
+                                  max_registers=128)
+        g3 = torch.autograd.grad((out3, h3), [*xs, z32], (g_out.float(), gh.float()))
+        assert all(torch.equal(a, b) for a, b in zip(g3, grads[4], strict=True))
+
+
 def test_shuffle_reduction_falls_back_on_the_cpu_and_bad_names_fail():
     """``reduce="shuffle"`` is CUDA-only: on the CPU the fused scan gives the tile reduction's values and
     gradients; an unknown reduction is a clear error; the policy kwarg reaches every layer."""
@@ -397,14 +437,18 @@ def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy)
                     state = tuple(s * 0 for s in state)
 
 
+CUDA_SCANS = ["warp", "fused", "fused_shuffle", "fused_s2", "fused_shuffle_s4", "fused_shuffle_s4_r128"]
+"""impl, then the fused backward's options: ``shuffle`` reduction, ``sK`` state split, ``rK`` register cap."""
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (run on the GPU machine)")
-@pytest.mark.parametrize("impl", ["warp", "fused", "fused_shuffle"])
+@pytest.mark.parametrize("impl", CUDA_SCANS)
 @pytest.mark.parametrize("shape", [(5, 130, 64), (3, 1560, 256), (2, 65, 256)])  # the training / rollout shapes
 @pytest.mark.parametrize("fast_math", [False, True])
 def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape, fast_math):
     """The CUDA kernels (gate and episode starts included) against the float64 reference on the CPU, also
     with CUDA fast math (approximate exp and division); ``fused_shuffle``: the fused backward's dB/dC
-    reduction by warp shuffles."""
+    reduction by warp shuffles; ``_sK`` / ``_rK``: its passes over the states and register cap."""
     # The backward reduces dC with a matmul: compare at full fp32 (training may run it in TF32).
     monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     set_fast_math(fast_math)
@@ -415,7 +459,10 @@ def test_cuda_warp_scan_matches_reference(monkeypatch, impl, shape, fast_math):
 
 
 def _check_cuda_scan(impl, shape):
-    impl, reduce = ("fused", "shuffle") if impl == "fused_shuffle" else (impl, "tile")
+    impl, *opts = impl.split("_")
+    reduce = "shuffle" if "shuffle" in opts else "tile"
+    split = next((int(o[1:]) for o in opts if o[0] == "s" and o[1:].isdigit()), 1)
+    regs = next((int(o[1:]) for o in opts if o[0] == "r" and o[1:].isdigit()), None)
     bt, L, E = shape
     ref = [x.requires_grad_() for x in _scan_inputs(bt=bt, L=L, E=E, bias_shift=1.0)]
     zz = torch.randn(bt, L, 2 * E, dtype=torch.float64).requires_grad_()
@@ -425,7 +472,8 @@ def _check_cuda_scan(impl, shape):
     gy, gh = torch.randn_like(out), torch.randn_like(h)
     g_ref = torch.autograd.grad((out, h), [*ref, zz], (gy, gh))
     xs = [x.detach().float().cuda().requires_grad_() for x in [*ref, zz]]
-    out2, h2 = selective_scan(*xs[:-1], impl=impl, z=xs[-1][..., E:], keep=keep.float().cuda(), reduce=reduce)
+    out2, h2 = selective_scan(*xs[:-1], impl=impl, z=xs[-1][..., E:], keep=keep.float().cuda(), reduce=reduce,
+                              split=split, max_registers=regs)
     g2 = torch.autograd.grad((out2, h2), xs, (gy.float().cuda(), gh.float().cuda()))
     assert (out2.double().cpu() - out).abs().max() <= 1e-4 * max(1.0, out.abs().max().item())
     for a, b in zip(g2, g_ref, strict=True):

@@ -52,6 +52,8 @@ def test_valid_edge_values_pass():
     ("env.rewards.bogus=3", ["env.rewards.bogus", "RewardTerm", "3"]),  # a new dict entry of the wrong kind
     ("train.policy_kwargs.bogus=3", ["train.policy_kwargs.bogus", "d_model"]),
     ("train.policy_kwargs.scan_reduce=warp", ["train.policy_kwargs.scan_reduce", "tile, shuffle", "'warp'"]),
+    ("train.policy_kwargs.scan_state_split=3", ["train.policy_kwargs.scan_state_split", "(1, 2, 4)", "3"]),
+    ("train.policy_kwargs.scan_max_registers=300", ["train.policy_kwargs.scan_max_registers", "32..255", "300"]),
     ("env.rewards.nosuch.weight=2", ["unknown config field 'env.rewards.nosuch.weight'"]),  # missing dict key
 ])
 def test_unknown_fields(assignment, needles):

@@ -109,6 +109,8 @@ class TokenModel(nn.Module):
         scan_chunk: int = 16,
         scan_fast_math: bool = False,
         scan_reduce: str = "tile",
+        scan_state_split: int = 1,
+        scan_max_registers: int = 0,
         checkpoint_layers: bool = False,
         mixed_precision: bool = False,
         activation: str = "elu",
@@ -153,7 +155,8 @@ class TokenModel(nn.Module):
             set_fast_math(scan_fast_math)  # a Warp module option: one setting for the process (see set_fast_math)
             self.backbone = MambaBackbone(d, num_layers, d_state=d_state, d_conv=d_conv, expand=expand,
                                           scan_impl=scan_impl, scan_block=scan_block,
-                                          scan_chunk=scan_chunk, scan_reduce=scan_reduce)
+                                          scan_chunk=scan_chunk, scan_reduce=scan_reduce,
+                                          scan_state_split=scan_state_split, scan_max_registers=scan_max_registers)
         elif backbone == "transformer":
             layer = nn.TransformerEncoderLayer(d, num_heads, dim_feedforward=2 * d, dropout=0.0, batch_first=True)
             self.backbone = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)

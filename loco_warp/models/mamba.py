@@ -22,12 +22,13 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .causal_conv import K_CONV, WarpCausalConv
-from .scan import REDUCTIONS, auto_impl, selective_scan
+from .scan import REDUCTIONS, auto_impl, selective_scan, tiled_bwd_kernel
 
 
 class MambaLayer(nn.Module):
     def __init__(self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2, scan_impl: str = "auto",
-                 scan_block: int = 256, scan_chunk: int = 16, scan_reduce: str = "tile"):
+                 scan_block: int = 256, scan_chunk: int = 16, scan_reduce: str = "tile", scan_state_split: int = 1,
+                 scan_max_registers: int = 0):
         super().__init__()
         self.d_model, self.d_state, self.d_conv = d_model, d_state, d_conv
         self.d_inner = e = expand * d_model
@@ -38,6 +39,10 @@ class MambaLayer(nn.Module):
         if scan_reduce not in REDUCTIONS:  # checked here too: on the CPU the fused scan never runs to check it
             raise ValueError(f"unknown scan_reduce '{scan_reduce}'; available: {', '.join(REDUCTIONS)}")
         self.scan_reduce = scan_reduce  # how the fused backward sums dB/dC over channels (scan.REDUCTIONS)
+        # the fused backward's passes over the states and register cap (0: the compiler's); built now, before
+        # the scan module's first launch, and checked here too (on the CPU the fused scan never runs)
+        self.scan_state_split, self.scan_max_registers = scan_state_split, scan_max_registers or None
+        tiled_bwd_kernel(scan_state_split, self.scan_max_registers)
         self.in_proj = nn.Linear(d_model, 2 * e, bias=False)
         self.conv_weight = nn.Parameter(torch.empty(e, d_conv).uniform_(-1 / math.sqrt(d_conv), 1 / math.sqrt(d_conv)))
         self.conv_bias = nn.Parameter(torch.zeros(e))
@@ -102,7 +107,8 @@ class MambaLayer(nn.Module):
         gated, new_ssm = selective_scan(  # y * SiLU(z)
             *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
             C.float().contiguous(), self.D, ssm.float(), impl=impl, z=z, keep=keep,
-            block=self.scan_block, chunk=self.scan_chunk, reduce=self.scan_reduce,
+            block=self.scan_block, chunk=self.scan_chunk, reduce=self.scan_reduce, split=self.scan_state_split,
+            max_registers=self.scan_max_registers,
         )
         out = self.out_proj(gated)
         return self.norm(out + h), new_ssm, new_conv

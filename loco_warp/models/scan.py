@@ -318,8 +318,10 @@ def _scan_bwd_chunk_kernel(
 
 SUB = wp.constant(4)
 """Tokens whose states the tiled backward keeps in registers at once (a sub-chunk of a CHUNK)."""
-_sub_states = wp.types.matrix(shape=(5, N_STATE), dtype=wp.float32)  # SUB + 1 rows: the state before, then SUB
-_vec_bc = wp.types.vector(length=2 * N_STATE, dtype=wp.float32)
+STATE_SPLITS = (1, 2, 4)
+"""Passes the tiled backward may split the N_STATE states into (``state_split``): each pass sweeps the sequence
+for N_STATE / split of them, so a thread holds that many states' registers (sm_90 cubin, NVRTC: 255 registers
+and a 272-byte spill frame with all 16 at once, i.e. one 256-thread block per SM)."""
 
 
 @wp.func
@@ -329,28 +331,21 @@ def _keep(keep: wp.array2d[wp.float32], use_keep: int, b: int, t: int):
     return 1.0
 
 
-@wp.func
-def _advance(h: _vec, a: _vec, d: float, x: float, kp: float, Bm: wp.array3d[wp.float32], b: int, t: int):
-    """One token of the state recursion: ``exp(d a) * keep * h + d x B_t``."""
-    out = _vec()
-    for n in range(N_STATE):
-        out[n] = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n]
-    return out
-
-
 _SHUFFLE_REDUCE = """
 #if defined(__CUDA_ARCH__)
-    // Block sum of the 32 floats of v, one result per component: a reduce-scatter within each warp (31
+    // Block sum of the M floats of v, one result per component: a reduce-scatter within each warp (M - 1
     // shuffles; after the step of offset o a lane keeps the half of its values whose index has bit o equal to
-    // its own, so lane l ends with the warp's sum of component l), then the warps' sums through shared memory.
-    // Two buffers by token parity: the next token's writes cannot race this token's reads (one sync a token).
-    __shared__ float part[2][32][32];
+    // its own, so lane l ends with the sum over its group of M lanes of component l % M), a butterfly over the
+    // 32 / M groups, then the warps' sums through shared memory. Two buffers by call parity: the next call's
+    // writes cannot race this call's reads (one sync a call; the caller alternates the parity).
+    constexpr int M = @M@;
+    __shared__ float part[2][32][M];
     const int lane = tid & 31, warp = tid >> 5, nwarps = nthreads >> 5;
-    float w[32];
+    float w[M];
     #pragma unroll
-    for (int i = 0; i < 32; ++i) w[i] = v[i];
+    for (int i = 0; i < M; ++i) w[i] = v[i];
     #pragma unroll
-    for (int o = 16; o >= 1; o >>= 1) {
+    for (int o = M / 2; o >= 1; o >>= 1) {
         const bool up = (lane & o) != 0;
         #pragma unroll
         for (int i = 0; i < o; ++i) {
@@ -359,9 +354,11 @@ _SHUFFLE_REDUCE = """
             w[i] = keep + __shfl_xor_sync(0xffffffffu, send, o);
         }
     }
-    part[parity][warp][lane] = w[0];
+    #pragma unroll
+    for (int o = M; o < 32; o <<= 1) w[0] += __shfl_xor_sync(0xffffffffu, w[0], o);
+    if (lane < M) part[parity][warp][lane] = w[0];
     __syncthreads();
-    if (warp == 0) {
+    if (warp == 0 && lane < M) {
         float acc = 0.0f;
         for (int k = 0; k < nwarps; ++k) acc += part[parity][k][lane];
         out[base + lane] = acc;
@@ -370,134 +367,195 @@ _SHUFFLE_REDUCE = """
 """
 
 
-@wp.func_native(_SHUFFLE_REDUCE)
-def _shuffle_reduce_bc(v: _vec_bc, tid: int, nthreads: int, parity: int, out: wp.array[wp.float32], base: int):
-    """CUDA only (a no-op elsewhere): ``out[base + i] = sum over the block's threads of v[i]``, i < 32, for a
-    block of ``nthreads`` (a multiple of 32, at most 1024) threads; ``tid``: the thread's index in the block.
-    Every thread of the block must call it (a barrier inside)."""
-    ...
+def _make_scan_bwd_tiled_kernel(ns: int, max_registers: int | None = None):
+    """The tiled backward for passes of ``ns`` states each (N_STATE / ns passes, a launch argument checks it);
+    ``max_registers``: CUDA's per-thread register cap (``__maxnreg__``) for it, None = the compiler's choice."""
+    vec_h = wp.types.vector(length=ns, dtype=wp.float32)
+    sub_h = wp.types.matrix(shape=(5, ns), dtype=wp.float32)  # SUB + 1 rows: the state before, then SUB
+    vec_bc = wp.types.vector(length=2 * ns, dtype=wp.float32)
+
+    def shuffle_reduce(v: vec_bc, tid: int, nthreads: int, parity: int, out: wp.array[wp.float32], base: int):
+        """CUDA only (a no-op elsewhere): ``out[base + i] = sum over the block's threads of v[i]``, i < 2 ns,
+        for a block of ``nthreads`` (a multiple of 32, at most 1024) threads; ``tid``: the thread's index in the
+        block. Every thread of the block must call it (a barrier inside)."""
+        ...
+
+    # the stub's body never names vec_bc, so its (postponed) annotations cannot see it: give them as types
+    shuffle_reduce.__annotations__ = {"v": vec_bc, "tid": int, "nthreads": int, "parity": int,
+                                      "out": wp.array[wp.float32], "base": int}
+    shuffle_reduce = wp.func_native(_SHUFFLE_REDUCE.replace("@M@", str(2 * ns)))(shuffle_reduce)
+
+    @wp.func
+    def advance(h: vec_h, a: vec_h, d: float, x: float, kp: float, Bm: wp.array3d[wp.float32], b: int, t: int,
+                n0: int):
+        """One token of the state recursion for states n0..n0+ns: ``exp(d a) * keep * h + d x B_t``."""
+        out = vec_h()
+        for n in range(ns):
+            out[n] = wp.exp(d * a[n]) * kp * h[n] + d * x * Bm[b, t, n0 + n]
+        return out
+
+    def kernel(
+        u: wp.array3d[wp.float32],
+        dt: wp.array3d[wp.float32],
+        dt_bias: wp.array[wp.float32],
+        A: wp.array2d[wp.float32],
+        Bm: wp.array3d[wp.float32],
+        Cm: wp.array3d[wp.float32],
+        D: wp.array[wp.float32],
+        h_ck: wp.array4d[wp.float32],
+        gy: wp.array3d[wp.float32],
+        keep: wp.array2d[wp.float32],
+        use_keep: int,
+        z: wp.array3d[wp.float32],
+        gated: int,
+        chunk: int,
+        n_pass: int,
+        gh: wp.array3d[wp.float32],
+        gu: wp.array3d[wp.float32],
+        gdt: wp.array3d[wp.float32],
+        gBC: wp.array3d[vec_bc],
+        gA_part: wp.array3d[wp.float32],
+        gD_part: wp.array2d[wp.float32],
+        gbias_part: wp.array2d[wp.float32],
+        gz: wp.array3d[wp.float32],
+        shuffle: int,
+        gBC_flat: wp.array[wp.float32],
+    ):
+        b, grp, lane = wp.tid()
+        e = grp * wp.block_dim() + lane
+        L = u.shape[1]
+        bias = dt_bias[e]
+        d_skip = D[e]
+        gd_acc = float(0.0)
+        gbias_acc = float(0.0)
+        n_chunks = (L + chunk - 1) // chunk
+        calls = int(0)  # block reductions so far: their parity picks the shuffle path's shared buffer
+        for p in range(n_pass):  # a runtime bound: one copy of the body, registers for ns states
+            n0 = p * ns
+            first = p == 0  # the terms outside the sum over states (D, the skip path) go in once
+            a = vec_h()
+            g = vec_h()
+            ga = vec_h()
+            for n in range(ns):
+                a[n] = A[e, n0 + n]
+                g[n] = gh[b, e, n0 + n]
+            for cc in range(n_chunks):
+                c = n_chunks - 1 - cc
+                t0 = c * chunk
+                t1 = wp.min(L, t0 + chunk)
+                n_sub = (t1 - t0 + SUB - 1) // SUB
+                for ss in range(n_sub):
+                    s0 = t0 + (n_sub - 1 - ss) * SUB
+                    h = vec_h()
+                    for n in range(ns):
+                        h[n] = h_ck[b, c, e, n0 + n]
+                    for t in range(t0, s0):
+                        h = advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], _keep(keep, use_keep, b, t),
+                                    Bm, b, t, n0)
+                    H = sub_h()  # H[0]: the state before the sub-chunk, H[i + 1]: after its token i
+                    for n in range(ns):
+                        H[0, n] = h[n]
+                    for i in range(SUB):
+                        t = s0 + i
+                        if t < t1:
+                            h = advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e],
+                                        _keep(keep, use_keep, b, t), Bm, b, t, n0)
+                            for n in range(ns):
+                                H[i + 1, n] = h[n]
+                    for ii in range(SUB):
+                        i = SUB - 1 - ii
+                        t = s0 + i
+                        if t < t1:  # the same for every thread of the block: all reach the reduction below
+                            x = u[b, t, e]
+                            pre = dt[b, t, e] + bias
+                            d = _softplus(pre)
+                            g_y = gy[b, t, e]
+                            if gated != 0:  # out = y SiLU(z): dL/dy = g SiLU(z), dL/dz = g y SiLU'(z)
+                                y_t = float(0.0)  # this pass's share of y_t (linear in it, so is dL/dz)
+                                if first:
+                                    y_t = d_skip * x
+                                for n in range(ns):
+                                    y_t += Cm[b, t, n0 + n] * H[i + 1, n]
+                                zz = z[b, t, e]
+                                sg = 1.0 / (1.0 + wp.exp(-zz))
+                                gz_t = g_y * y_t * sg * (1.0 + zz * (1.0 - sg))
+                                if first:
+                                    gz[b, t, e] = gz_t
+                                else:
+                                    gz[b, t, e] = gz[b, t, e] + gz_t
+                                g_y = g_y * zz * sg
+                            gx = float(0.0)
+                            if first:
+                                gd_acc += g_y * x
+                                gx = g_y * d_skip
+                            gdelta = float(0.0)
+                            kp = _keep(keep, use_keep, b, t)
+                            v = vec_bc()
+                            for n in range(ns):
+                                h_prev = H[i, n]
+                                b_n = Bm[b, t, n0 + n]
+                                g_h = g[n] + g_y * Cm[b, t, n0 + n]
+                                da = wp.exp(d * a[n]) * kp
+                                v[n] = g_h * d * x  # this channel's term of dB_t
+                                v[ns + n] = g_y * H[i + 1, n]  # and of dC_t
+                                gdelta += g_h * (a[n] * da * h_prev + x * b_n)
+                                gx += g_h * d * b_n
+                                ga[n] += g_h * da * d * h_prev
+                                g[n] = g_h * da
+                            slot = grp * n_pass + p
+                            if shuffle != 0:  # CUDA: warp shuffles (the same for every thread of the block)
+                                shuffle_reduce(v, lane, wp.block_dim(), calls % 2, gBC_flat,
+                                               ((b * L + t) * gBC.shape[2] + slot) * (2 * ns))
+                            else:
+                                wp.tile_store(gBC[b, t], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(slot,))
+                            calls += 1
+                            g_pre = gdelta / (1.0 + wp.exp(-pre))
+                            gbias_acc += g_pre
+                            if first:
+                                gdt[b, t, e] = g_pre
+                                gu[b, t, e] = gx
+                            else:
+                                gdt[b, t, e] = gdt[b, t, e] + g_pre
+                                gu[b, t, e] = gu[b, t, e] + gx
+            for n in range(ns):
+                gh[b, e, n0 + n] = g[n]
+                gA_part[b, e, n0 + n] = ga[n]
+        gD_part[b, e] = gd_acc
+        gbias_part[b, e] = gbias_acc
+
+    kernel.__doc__ = f"""The whole backward sweep in one launch ({ns} of the N_STATE states per pass): one block
+    per (batch row, group of block_dim channels), one thread per channel.
+
+    Per pass (``n_pass = N_STATE / {ns}``; the state adjoints of different states are independent), per chunk
+    (last first) and per sub-chunk of SUB tokens (last first), each thread recomputes its states from the
+    chunk's checkpoint up to the sub-chunk and keeps the sub-chunk's SUB states in registers, then runs the
+    state adjoint back through them. The pass's dB_t and dC_t (sums over channels) are block reductions, one
+    per token, written as ``gBC[b, t, group * n_pass + pass]``, summed over the block's channels (the caller
+    sums the groups): no per-channel ``[Bt, L, E, N]`` terms go through memory. The per-token gradients (du,
+    ddt, dz) are sums over states: the first pass writes them, the others add to them. ``gh`` holds the adjoint
+    of the last state on entry and that of ``h0`` on exit. ``gated``: ``gy`` is the gradient of
+    ``y * SiLU(z)``; y is recomputed from the states and ``gz`` written."""
+    name = f"_scan_bwd_tiled_kernel_{ns}" + (f"_r{max_registers}" if max_registers else "")
+    return wp.kernel(kernel, name=name, enable_backward=False, cuda_max_registers=max_registers), vec_bc
 
 
-@wp.kernel(enable_backward=False)
-def _scan_bwd_tiled_kernel(
-    u: wp.array3d[wp.float32],
-    dt: wp.array3d[wp.float32],
-    dt_bias: wp.array[wp.float32],
-    A: wp.array2d[wp.float32],
-    Bm: wp.array3d[wp.float32],
-    Cm: wp.array3d[wp.float32],
-    D: wp.array[wp.float32],
-    h_ck: wp.array4d[wp.float32],
-    gy: wp.array3d[wp.float32],
-    keep: wp.array2d[wp.float32],
-    use_keep: int,
-    z: wp.array3d[wp.float32],
-    gated: int,
-    chunk: int,
-    gh: wp.array3d[wp.float32],
-    gu: wp.array3d[wp.float32],
-    gdt: wp.array3d[wp.float32],
-    gBC: wp.array3d[_vec_bc],
-    gA_part: wp.array3d[wp.float32],
-    gD_part: wp.array2d[wp.float32],
-    gbias_part: wp.array2d[wp.float32],
-    gz: wp.array3d[wp.float32],
-    shuffle: int,
-    gBC_flat: wp.array[wp.float32],
-):
-    """The whole backward sweep in one launch: one block per (batch row, group of block_dim channels), one thread
-    per channel.
+_SCAN_BWD_TILED = {(1, None): _make_scan_bwd_tiled_kernel(N_STATE)}
+"""(state split, register cap) -> (tiled backward kernel, its dB/dC vector type); the default at import, so the
+module's content (and its kernel-cache entry) is that of the default unless a model asks for another."""
 
-    Per chunk (last first) and per sub-chunk of SUB tokens (last first), each thread recomputes its state from
-    the chunk's checkpoint up to the sub-chunk and keeps the sub-chunk's SUB states in registers, then runs the
-    state adjoint back through them. dB_t and dC_t (sums over channels) are block reductions, one per token,
-    written as ``gBC[b, t, group] = (dB_t, dC_t)`` summed over the block's channels (the caller sums the groups):
-    no per-channel ``[Bt, L, E, N]`` terms go through memory. ``gh``
-    holds the adjoint of the last state on entry and that of ``h0`` on exit. ``gated``: ``gy`` is the gradient
-    of ``y * SiLU(z)``; y is recomputed from the states and ``gz`` written."""
-    b, grp, lane = wp.tid()
-    e = grp * wp.block_dim() + lane
-    L = u.shape[1]
-    a = _vec()
-    g = _vec()
-    ga = _vec()
-    for n in range(N_STATE):
-        a[n] = A[e, n]
-        g[n] = gh[b, e, n]
-    bias = dt_bias[e]
-    d_skip = D[e]
-    gd_acc = float(0.0)
-    gbias_acc = float(0.0)
-    n_chunks = (L + chunk - 1) // chunk
-    for cc in range(n_chunks):
-        c = n_chunks - 1 - cc
-        t0 = c * chunk
-        t1 = wp.min(L, t0 + chunk)
-        n_sub = (t1 - t0 + SUB - 1) // SUB
-        for ss in range(n_sub):
-            s0 = t0 + (n_sub - 1 - ss) * SUB
-            h = _vec()
-            for n in range(N_STATE):
-                h[n] = h_ck[b, c, e, n]
-            for t in range(t0, s0):
-                h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], _keep(keep, use_keep, b, t), Bm, b, t)
-            H = _sub_states()  # H[0]: the state before the sub-chunk, H[i + 1]: after its token i
-            for n in range(N_STATE):
-                H[0, n] = h[n]
-            for i in range(SUB):
-                t = s0 + i
-                if t < t1:
-                    h = _advance(h, a, _softplus(dt[b, t, e] + bias), u[b, t, e], _keep(keep, use_keep, b, t), Bm,
-                                 b, t)
-                    for n in range(N_STATE):
-                        H[i + 1, n] = h[n]
-            for ii in range(SUB):
-                i = SUB - 1 - ii
-                t = s0 + i
-                if t < t1:  # the same for every thread of the block: the block reduction below is reached by all
-                    x = u[b, t, e]
-                    pre = dt[b, t, e] + bias
-                    d = _softplus(pre)
-                    g_y = gy[b, t, e]
-                    if gated != 0:  # out = y SiLU(z): dL/dy = g SiLU(z), dL/dz = g y SiLU'(z)
-                        y_t = d_skip * x
-                        for n in range(N_STATE):
-                            y_t += Cm[b, t, n] * H[i + 1, n]
-                        zz = z[b, t, e]
-                        sg = 1.0 / (1.0 + wp.exp(-zz))
-                        gz[b, t, e] = g_y * y_t * sg * (1.0 + zz * (1.0 - sg))
-                        g_y = g_y * zz * sg
-                    gd_acc += g_y * x
-                    gx = g_y * d_skip
-                    gdelta = float(0.0)
-                    kp = _keep(keep, use_keep, b, t)
-                    v = _vec_bc()
-                    for n in range(N_STATE):
-                        h_prev = H[i, n]
-                        b_n = Bm[b, t, n]
-                        g_h = g[n] + g_y * Cm[b, t, n]
-                        da = wp.exp(d * a[n]) * kp
-                        v[n] = g_h * d * x  # this channel's term of dB_t
-                        v[N_STATE + n] = g_y * H[i + 1, n]  # and of dC_t
-                        gdelta += g_h * (a[n] * da * h_prev + x * b_n)
-                        gx += g_h * d * b_n
-                        ga[n] += g_h * da * d * h_prev
-                        g[n] = g_h * da
-                    if shuffle != 0:  # CUDA: warp shuffles (the same for every thread of the block)
-                        n_grp = gBC.shape[2]
-                        _shuffle_reduce_bc(v, lane, wp.block_dim(), t % 2, gBC_flat,
-                                           ((b * L + t) * n_grp + grp) * (2 * N_STATE))
-                    else:
-                        wp.tile_store(gBC[b, t], wp.tile_sum(wp.tile(v, preserve_type=True)), offset=(grp,))
-                    g_pre = gdelta / (1.0 + wp.exp(-pre))
-                    gdt[b, t, e] = g_pre
-                    gbias_acc += g_pre
-                    gu[b, t, e] = gx
-    for n in range(N_STATE):
-        gh[b, e, n] = g[n]
-        gA_part[b, e, n] = ga[n]
-    gD_part[b, e] = gd_acc
-    gbias_part[b, e] = gbias_acc
+
+def tiled_bwd_kernel(split: int = 1, max_registers: int | None = None):
+    """The tiled backward for ``split`` passes over the states (:data:`STATE_SPLITS`) under a per-thread register
+    cap (``max_registers``, 32..255; None: the compiler's choice), built on first use. Ask for it before the
+    first launch of the module (a model does so when built): a new kernel makes Warp rebuild the module."""
+    if split not in STATE_SPLITS:
+        raise ValueError(f"the fused scan's state_split must be one of {STATE_SPLITS}, got {split}")
+    if max_registers is not None and not 32 <= max_registers <= 255:
+        raise ValueError(f"the fused scan's max_registers must be in 32..255 (or none), got {max_registers}")
+    key = (split, max_registers)
+    if key not in _SCAN_BWD_TILED:
+        _SCAN_BWD_TILED[key] = _make_scan_bwd_tiled_kernel(N_STATE // split, max_registers)
+    return _SCAN_BWD_TILED[key]
 
 
 def set_fast_math(enabled: bool) -> None:
@@ -616,7 +674,7 @@ class WarpTiledScan(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256, chunk: int = CHUNK,
-                reduce: str = "tile"):
+                reduce: str = "tile", split: int = 1, max_registers: int | None = None):
         wp.init()
         bt, L, e = u.shape
         if A.shape[-1] != N_STATE or min(e, block) > 1024:
@@ -626,6 +684,7 @@ class WarpTiledScan(torch.autograd.Function):
             raise ValueError(f"the fused scan's chunk must be >= 1 token, got {chunk}")
         if reduce not in REDUCTIONS:
             raise ValueError(f"unknown reduction '{reduce}' of the fused scan; available: {', '.join(REDUCTIONS)}")
+        tiled_bwd_kernel(split, max_registers)  # checks both
         dev = _warp_device(u)
         tensors = [x.detach().contiguous().float() for x in (u, dt, dt_bias, A, B, C, D, h0)]
         zf = None if z is None else z.detach().float()
@@ -641,7 +700,7 @@ class WarpTiledScan(torch.autograd.Function):
         _launch(_scan_fwd_kernel, (bt, e), [*ins, *gate, *outs], dev)
         if save:
             ctx.gated, ctx.use_keep, ctx.block, ctx.chunk = zf is not None, use_keep, block, chunk
-            ctx.reduce = reduce
+            ctx.reduce, ctx.split, ctx.max_registers = reduce, split, max_registers
             ctx.save_for_backward(*tensors[:7], h_ck, keep_t, *([zf] if zf is not None else []))
         return out, h_last
 
@@ -654,22 +713,28 @@ class WarpTiledScan(torch.autograd.Function):
               else gh_last.detach().contiguous().float().clone())
         gu, gdt = torch.empty_like(u), torch.empty_like(dt)
         block = ctx.block if e % ctx.block == 0 else e  # channels per block; the groups are summed below
-        gBC = torch.empty(bt, L, e // block, 2 * N_STATE, device=u.device)
+        split = ctx.split
+        kernel, vec_bc = tiled_bwd_kernel(split, ctx.max_registers)
+        # per (group, pass): (dB, dC) of the pass's N_STATE / split states, summed over the group's channels
+        gBC = torch.empty(bt, L, e // block * split, 2 * N_STATE // split, device=u.device)
         gA_part = torch.empty(bt, e, N_STATE, device=u.device)
         gD_part, gbias_part = torch.empty(bt, e, device=u.device), torch.empty(bt, e, device=u.device)
         z = zs[0] if ctx.gated else gy  # gy: a placeholder the kernel does not read
         gz = torch.empty_like(u) if ctx.gated else gu
         ins = [*(wp.from_torch(x) for x in (u, dt, dt_bias, A, B, C, D, h_ck, gy, keep_t)), ctx.use_keep,
                wp.from_torch(z)]
-        outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=_vec_bc),
+        outs = [wp.from_torch(gh), wp.from_torch(gu), wp.from_torch(gdt), wp.from_torch(gBC, dtype=vec_bc),
                 *(wp.from_torch(x) for x in (gA_part, gD_part, gbias_part, gz))]
         # warp shuffles need whole warps and CUDA; the tile reduction runs anywhere
         shuffle = int(ctx.reduce == "shuffle" and u.is_cuda and block % 32 == 0)
-        _launch_tiled(_scan_bwd_tiled_kernel, [bt, e // block], block,
-                      [*ins, int(ctx.gated), ctx.chunk, *outs, shuffle, wp.from_torch(gBC.view(-1))], _warp_device(u))
-        gB, gC = (gBC[:, :, 0] if gBC.shape[2] == 1 else gBC.sum(2)).split(N_STATE, dim=-1)
+        _launch_tiled(kernel, [bt, e // block], block,
+                      [*ins, int(ctx.gated), ctx.chunk, split, *outs, shuffle, wp.from_torch(gBC.view(-1))],
+                      _warp_device(u))
+        gBC = gBC.view(bt, L, e // block, split, 2, N_STATE // split)
+        gBC = gBC[:, :, 0] if e == block else gBC.sum(2)  # [bt, L, split, 2, N / split]
+        gB, gC = gBC.transpose(2, 3).reshape(bt, L, 2, N_STATE).unbind(2)
         return (gu, gdt, gbias_part.sum(0), gA_part.sum(0), gB, gC, gD_part.sum(0), gh,
-                gz if ctx.gated else None, None, None, None, None)
+                gz if ctx.gated else None, None, None, None, None, None, None)
 
 
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
@@ -679,18 +744,20 @@ def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
 
 
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256,
-                   chunk: int = CHUNK, reduce: str = "tile"):
+                   chunk: int = CHUNK, reduce: str = "tile", split: int = 1, max_registers: int | None = None):
     """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
     output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
     0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
     backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E). ``chunk``:
     tokens between the states the fused forward stores for its backward (see :class:`WarpTiledScan`); the
     other implementations keep ``CHUNK``. ``reduce``: how the fused backward sums dB/dC over a block's channels
-    (:data:`REDUCTIONS`)."""
+    (:data:`REDUCTIONS`). ``split``, ``max_registers``: passes of the fused backward over the states and its
+    register cap (:func:`tiled_bwd_kernel`)."""
     if impl == "auto":
         impl = auto_impl(u.is_cuda, A.shape[-1], u.dtype)
     if impl == "fused":
-        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block, chunk, reduce)
+        return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block, chunk, reduce, split,
+                                   max_registers)
     if impl == "warp":
         y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "chunked":

@@ -18,13 +18,13 @@ except ImportError:  # the test module only needs pytest's decorators at import 
 import torch
 
 from loco_warp.models.scan import set_fast_math
-from tests.test_models import _check_cuda_scan
+from tests.test_models import CUDA_SCANS, _check_cuda_scan
 
 torch.backends.cuda.matmul.allow_tf32 = False
 failed = 0
 for fast_math in (False, True):
     set_fast_math(fast_math)
-    for impl in ("warp", "fused", "fused_shuffle"):
+    for impl in CUDA_SCANS:
         for shape in ((5, 130, 64), (3, 1560, 256), (2, 65, 256)):
             try:
                 _check_cuda_scan(impl, shape)
