@@ -10,7 +10,7 @@ out=${OUT:-/tmp}/measure.txt
   python scripts/gpu_host/scancheck.py 2>&1 | grep scancheck
   regs="--scan_state_split 4 --scan_max_registers 128"  # 4 states a pass under 128 registers: 2 blocks per SM
   for f in "" "--scan_reduce shuffle --scan_fast_math" "$regs" "--scan_reduce shuffle --scan_fast_math $regs" \
-           "--scan_reduce shuffle" "--scan_state_split 4" ""; do
+           "--scan_reduce shuffle" "--scan_reduce shuffle --scan_block 32" ""; do
     echo "=== model_stats mamba $f ($(nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader))"
     python scripts/model_stats.py --policy mamba --repeats "${1:-3}" $f 2>&1 | grep -vE "^Module|^Warp|^ +(CUDA|Devices|\"|Kernel)|cache" | tail -25
   done
