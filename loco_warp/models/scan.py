@@ -321,7 +321,7 @@ SUB = wp.constant(4)
 STATE_SPLITS = (1, 2, 4)
 """Passes the tiled backward may split the N_STATE states into (``state_split``): each pass sweeps the sequence
 for N_STATE / split of them, so a thread holds that many states' registers (sm_90 cubin, NVRTC: 255 registers
-and a 272-byte spill frame with all 16 at once, i.e. one 256-thread block per SM)."""
+and a 320-byte stack frame with all 16 at once, i.e. one 256-thread block per SM; scripts/gpu_host/kernel_regs.py)."""
 
 
 @wp.func
@@ -670,7 +670,8 @@ class WarpTiledScan(torch.autograd.Function):
     ``(ceil(chunk / SUB) - 1) / 2 + 1`` extra state advances per token (2.5 at 16, 1 at SUB = 4) for
     ``16 / chunk`` times the stored states' memory of ``chunk = 16`` (0.8 GB per layer at 512 x 1560 tokens).
 
-    ``reduce``: how those per-token sums over the block's channels run (:data:`REDUCTIONS`)."""
+    ``reduce``: how those per-token sums over the block's channels run (:data:`REDUCTIONS`). ``split`` and
+    ``max_registers``: the backward's passes over the states and its CUDA register cap (:func:`tiled_bwd_kernel`)."""
 
     @staticmethod
     def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, z=None, keep=None, block: int = 256, chunk: int = CHUNK,
