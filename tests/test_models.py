@@ -72,19 +72,24 @@ def test_scans_with_resets_match_float64_reference(impl, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
+def _gated_reference(L, seed, z_seed, keep_seed, start_row):
+    """Float64 reference of a gated scan with episode starts (``keep``; row ``start_row`` starts at token 0):
+    (inputs, z, keep, out, h_L, d_out, d_h, the gradients of inputs and z)."""
+    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0, seed=seed)]
+    zz = torch.randn(3, L, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(z_seed)).requires_grad_()
+    keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(keep_seed)) > 0.2).double()
+    keep[start_row, 0] = 0.0
+    y, h = scan_reference(*ref, keep)
+    out = y * torch.nn.functional.silu(zz)
+    g_out, gh = torch.randn_like(out), torch.randn_like(h)
+    return ref, zz, keep, out, h, g_out, gh, torch.autograd.grad((out, h), [*ref, zz], (g_out, gh))
+
+
 @pytest.mark.parametrize("chunk", [1, 4, 5, 64])
 def test_fused_scan_any_chunk_matches_float64_reference(chunk):
     """The fused scan's stored-state spacing (chunk = SUB, not a multiple of SUB, longer than the sequence)
     changes memory and recompute, never values or gradients: gate, episode starts, blocks of 4 channels."""
-    L = 37
-    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0)]
-    zz = torch.randn(3, L, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(2)).requires_grad_()
-    keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(4)) > 0.2).double()
-    keep[1, 0] = 0.0
-    y, h = scan_reference(*ref, keep)
-    out = y * torch.nn.functional.silu(zz)
-    g_out, gh = torch.randn_like(out), torch.randn_like(h)
-    g_ref = torch.autograd.grad((out, h), [*ref, zz], (g_out, gh))
+    ref, zz, keep, out, h, g_out, gh, g_ref = _gated_reference(37, seed=0, z_seed=2, keep_seed=4, start_row=1)
     xs = [x.detach().float().requires_grad_() for x in ref]
     z32 = zz.detach().float().requires_grad_()
     out2, h2 = selective_scan(*xs, impl="fused", z=z32, keep=keep.float(), block=4, chunk=chunk)
@@ -101,15 +106,7 @@ def test_fused_scan_state_split_matches_float64_reference_and_unsplit_values(spl
     """The fused backward in passes over the states (``split``: N_STATE / split per pass; fewer registers a
     thread) gives the gradients of the float64 reference, and within float rounding those of one pass: gate,
     episode starts, blocks of 4 channels (two groups), a chunk that is not a multiple of SUB."""
-    L = 29
-    ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=1.0, seed=5)]
-    zz = torch.randn(3, L, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(6)).requires_grad_()
-    keep = (torch.rand(3, L, generator=torch.Generator().manual_seed(7)) > 0.2).double()
-    keep[2, 0] = 0.0
-    y, h = scan_reference(*ref, keep)
-    out = y * torch.nn.functional.silu(zz)
-    g_out, gh = torch.randn_like(out), torch.randn_like(h)
-    g_ref = torch.autograd.grad((out, h), [*ref, zz], (g_out, gh))
+    ref, zz, keep, out, h, g_out, gh, g_ref = _gated_reference(29, seed=5, z_seed=6, keep_seed=7, start_row=2)
     grads = {}
     for s in (1, split):
         xs = [x.detach().float().requires_grad_() for x in ref]
