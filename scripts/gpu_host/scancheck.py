@@ -1,6 +1,7 @@
 """CUDA scan kernels against the float64 reference, without pytest (the GPU host has none):
 the checks of tests/test_models.py::test_cuda_warp_scan_matches_reference, every impl x shape x fast_math.
-Run from the repository root: python scripts/gpu_host/scancheck.py; exit status 1 when any check fails."""
+Run from the repository root: python scripts/gpu_host/scancheck.py [IMPL ...] (default: every CUDA_SCANS entry);
+exit status 1 when any check fails or an IMPL is unknown."""
 
 import os
 import sys
@@ -21,10 +22,14 @@ from loco_warp.models.scan import set_fast_math
 from tests.test_models import CUDA_SCANS, _check_cuda_scan
 
 torch.backends.cuda.matmul.allow_tf32 = False
+impls = sys.argv[1:] or CUDA_SCANS
+unknown = [i for i in impls if i not in CUDA_SCANS]
+if unknown:
+    sys.exit(f"scancheck: unknown impl {', '.join(unknown)}; known: {', '.join(CUDA_SCANS)}")
 failed = 0
 for fast_math in (False, True):
     set_fast_math(fast_math)
-    for impl in CUDA_SCANS:
+    for impl in impls:
         for shape in ((5, 130, 64), (3, 1560, 256), (2, 65, 256)):
             try:
                 _check_cuda_scan(impl, shape)

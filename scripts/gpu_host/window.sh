@@ -11,7 +11,7 @@ t_start=$(date +%s)
 out=${OUT:-/tmp}/window.txt
 log() { echo "$*" | tee -a "$out"; }
 log "$(nvidia-smi --query-gpu=name,memory.used,utilization.gpu --format=csv,noheader)"
-python scripts/gpu_host/scancheck.py > /tmp/scancheck.txt 2>&1
+python scripts/gpu_host/scancheck.py fused fused_shuffle fused_shuffle_s4_r128 > /tmp/scancheck.txt 2>&1
 grep -E "FAIL|scancheck:" /tmp/scancheck.txt | tee -a "$out"
 passed() { ! grep -E "impl=$1 " /tmp/scancheck.txt | grep -q FAIL && grep -qE "impl=$1 .*PASS" /tmp/scancheck.txt; }
 
