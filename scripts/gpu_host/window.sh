@@ -3,6 +3,7 @@
 # (model_stats.py, mamba, 4096 envs), then start the training with the fastest variant that passed the checks
 # (the default unless a lever is >= 3% faster on the mini-batch), and poll it until SECONDS after the start.
 # usage: bash scripts/gpu_host/window.sh NAME SECONDS [train.py args ...]   (repository root, after unpack.sh)
+#        NAME "-": check and time only, start nothing
 # output: $OUT/window.txt (checks, timings, choice) and, from poll.sh, $OUT/pack.tgz
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
@@ -35,6 +36,7 @@ for v in "${variants[@]}"; do
   fi
 done
 log "choice: ${best_set:-defaults} (${best_ms:-?} ms per mini-batch; default ${default_ms:-?} ms)"
+[ "$name" = "-" ] && exit 0
 bash "$(dirname "$0")/start.sh" "$name" "$@" ${best_set:+--set $best_set} | tee -a "$out"
 left=$(( secs - ($(date +%s) - t_start) ))
 [ "$left" -gt 5 ] && bash "$(dirname "$0")/poll.sh" "$left"
