@@ -133,8 +133,8 @@ def main() -> None:
     p.add_argument("--repeats", type=positive_int, default=10)
     p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
     p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
-    p.add_argument("--profile", action="store_true", help="print the top CUDA kernels of rollout and training")
-    p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "fused", "chunked"],
+    p.add_argument("--profile", action="store_true", help="print the top CUDA kernels (CPU: operators) of rollout and training")
+    p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "fused", "chunked", "cpu"],
                    help="selective-scan implementation of the Mamba layers")
     p.add_argument("--scan_block", type=positive_int, default=256,
                    help="channels per block of the fused scan's backward (scan_impl fused)")
@@ -208,8 +208,8 @@ def main() -> None:
     report["train_minibatch_ms"] = _timed(train_step, dev, max(1, args.repeats // 2))
     report["train_minibatch_peak_gib"] = _peak(train_step, dev)
     if args.profile:
-        _profile("rollout step", rollout)
-        _profile("training mini-batch", train_step)
+        _profile("rollout step", rollout, dev)
+        _profile("training mini-batch", train_step, dev)
     if actor.is_recurrent:
         report.update(_scan_bench(actor, n, b, t, dev))
         per_env_step = sum(h.numel() for h in actor.backbone.zero_state(1, "cpu")) * 4  # bytes, [L, 1, D] each
@@ -228,15 +228,18 @@ def main() -> None:
     print(json.dumps(report))
 
 
-def _profile(name, fn):
+def _profile(name, fn, device):
+    """torch.profiler's top operators of one call of ``fn``: by CUDA time on a GPU, by CPU time on the CPU."""
     from torch.profiler import ProfilerActivity, profile
 
+    cuda = device.startswith("cuda")
     fn()
-    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+    with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])) as prof:
         fn()
-        torch.cuda.synchronize()
-    print(f"--- {name}: top kernels by CUDA time")
-    print(prof.key_averages().table(sort_by="self_cuda_time_total", row_limit=15, max_name_column_width=60))
+        _sync(device)
+    key = "self_cuda_time_total" if cuda else "self_cpu_time_total"
+    print(f"--- {name}: top {'kernels by CUDA' if cuda else 'operators by CPU'} time")
+    print(prof.key_averages().table(sort_by=key, row_limit=15, max_name_column_width=60))
 
 
 def _scan_bench(model, n, b, t, dev):

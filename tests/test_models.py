@@ -9,6 +9,7 @@ from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
 from loco_warp.models import model_cfgs
+from loco_warp.models.cpu_scan import CpuScan
 from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone, MambaLayer
 from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference, selective_scan, set_fast_math
@@ -23,8 +24,8 @@ def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
     return [u, dt, bias, A, B, C, f(E), f(bt, E, N)]
 
 
-@pytest.mark.parametrize("impl", [ChunkedScan.apply, WarpScan.apply, WarpTiledScan.apply],
-                         ids=["chunked", "warp", "fused"])
+@pytest.mark.parametrize("impl", [ChunkedScan.apply, CpuScan.apply, WarpScan.apply, WarpTiledScan.apply],
+                         ids=["chunked", "cpu", "warp", "fused"])
 @pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65), (0.0, 1)])
 def test_fast_scans_match_float64_reference(impl, bias_shift, L):
     ref = [x.requires_grad_() for x in _scan_inputs(L=L, bias_shift=bias_shift)]
@@ -41,6 +42,34 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
+def test_auto_picks_the_compiled_cpu_scan_on_the_cpu():
+    """The CPU's default is the compiled C scan (this machine and CI have a C compiler); fused on CUDA."""
+    from loco_warp.models.cpu_scan import available
+    from loco_warp.models.scan import auto_impl
+
+    assert available()
+    assert auto_impl(False, 16) == "cpu" and auto_impl(False, 16, torch.float64) == "chunked"
+    assert auto_impl(True, 16) == "fused" and auto_impl(True, 8) == "chunked"
+
+
+def test_cpu_scan_without_a_compiler_falls_back_to_the_torch_scan(monkeypatch, tmp_path):
+    """A failing compiler is a one-line error from the build and a warning from available(); auto then runs the
+    torch scan, and nothing is left in the cache."""
+    import loco_warp.models.cpu_scan as cs
+    from loco_warp.models.scan import auto_impl
+
+    monkeypatch.setenv("CC", "false")
+    monkeypatch.setenv("LOCO_WARP_CACHE", str(tmp_path))
+    with pytest.raises(RuntimeError, match="false failed"):
+        cs._build()
+    monkeypatch.setattr(cs, "_lib", None)
+    monkeypatch.setattr(cs, "_tried", False)
+    with pytest.warns(UserWarning, match="not available"):
+        assert not cs.available()
+    assert auto_impl(False, 16) == "chunked"
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_reference_scan_reset_starts_from_a_zero_state():
     """keep_t = 0 drops the state before token t: the same as a fresh scan from h = 0 from there on."""
     u, dt, bias, A, B, C, D, h0 = _scan_inputs(L=20)
@@ -53,7 +82,7 @@ def test_reference_scan_reset_starts_from_a_zero_state():
     assert torch.equal(y[[0, 2]], y3[[0, 2]]) and torch.equal(y[1, :7], y3[1, :7])
 
 
-@pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
+@pytest.mark.parametrize("impl", ["chunked", "cpu", "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 5])
 def test_scans_with_resets_match_float64_reference(impl, L):
     """Episode starts inside a sequence (keep = 0, first token included): values and gradients; the fused
@@ -170,7 +199,7 @@ def test_scan_fast_math_is_set_by_the_policy_and_keeps_cpu_values():
         set_fast_math(False)
 
 
-@pytest.mark.parametrize("impl", ["chunked", "warp", "fused"])
+@pytest.mark.parametrize("impl", ["chunked", "cpu", "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 1])
 def test_gated_scan_matches_float64_reference(impl, L):
     """selective_scan(..., z=z) = y * SiLU(z) with its gradients, z a strided view (half of in_proj's output);
@@ -233,7 +262,7 @@ def test_warp_causal_conv_equals_conv1d(L, starts):
         assert (a.double() - b).abs().max() < 1e-5 * max(1.0, b.abs().max().item())
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "fused"])
+@pytest.mark.parametrize("scan_impl", ["chunked", "cpu", "fused"])
 def test_episode_start_inside_a_call_equals_a_fresh_start(scan_impl):
     """Layers called on [episode A's tail ; episode B] with keep = 0 at B's first token give B exactly what a
     fresh call from the zero state gives (outputs, final states, the gradients into B's inputs), and A's part
@@ -257,7 +286,7 @@ def test_episode_start_inside_a_call_equals_a_fresh_start(scan_impl):
         assert (gx - gx_b).abs().max() < 1e-5 and gx[1, :start].abs().max() == 0.0
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "warp", "fused"])
+@pytest.mark.parametrize("scan_impl", ["chunked", "cpu", "warp", "fused"])
 def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
     torch.manual_seed(0)
     net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)

@@ -740,13 +740,19 @@ class WarpTiledScan(torch.autograd.Function):
 
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
     """What ``impl="auto"`` runs: the fused Warp kernels on CUDA (H100: fwd+bwd 44 ms vs 64 for "warp"); on the
-    single-threaded Warp CPU device torch's chunked loop is as fast."""
-    return "fused" if is_cuda and n_state == N_STATE and dtype == torch.float32 else "chunked"
+    CPU the compiled C scan (:mod:`loco_warp.models.cpu_scan`; 2-core CPU, 16 x 1560 x 128: fwd+bwd 3.4x faster
+    than "chunked") when a C compiler built it, else torch's chunked loop (the single-threaded Warp CPU device is
+    slower than both)."""
+    if is_cuda:
+        return "fused" if n_state == N_STATE and dtype == torch.float32 else "chunked"
+    from .cpu_scan import available
+
+    return "cpu" if dtype == torch.float32 and available() else "chunked"
 
 
 def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, keep=None, block: int = 256,
                    chunk: int = CHUNK, reduce: str = "tile", split: int = 1, max_registers: int | None = None):
-    """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "reference"}. With ``z [Bt, L, E]`` the
+    """Dispatch: ``impl`` in {"auto", "warp", "fused", "chunked", "cpu", "reference"}. With ``z [Bt, L, E]`` the
     output is the gated ``y * SiLU(z)`` (fused into the kernels by "fused", in torch otherwise). ``keep [Bt, L]``:
     0 at tokens that start a new episode (see the module docstring). ``block``: channels per block of the fused
     backward (its dB/dC reductions run inside blocks of that many threads; a divisor of E, else E). ``chunk``:
@@ -763,6 +769,10 @@ def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, k
         y, h = WarpScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "chunked":
         y, h = ChunkedScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
+    elif impl == "cpu":
+        from .cpu_scan import CpuScan
+
+        y, h = CpuScan.apply(u, dt, dt_bias, A, B, C, D, h0, keep)
     elif impl == "reference":
         y, h = scan_reference(u, dt, dt_bias, A, B, C, D, h0, keep)
     else:

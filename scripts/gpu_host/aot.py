@@ -43,13 +43,18 @@ for i, (name, module) in enumerate(mods):
 print(f"aot: {done} modules compiled for sm_{args.arch}")
 
 # The scan kernels run with launch-time block sizes and an optional fast-math build, each its own binary.
+# Then again with the state-split lever of window.sh (split 4, 128 registers) added: a new kernel is a new module.
 scan = context.user_modules.get("loco_warp.models.scan")
-if scan is not None:
-    for block_dim in (64, 256):
-        for fast_math in (False, True):
-            if k != 0:
-                break
-            wp.set_module_options({"block_dim": block_dim, "fast_math": fast_math}, module="loco_warp.models.scan")
-            t = time.time()
-            wp.compile_aot_module(scan, arch=args.arch)
-            print(f"aot loco_warp.models.scan block_dim={block_dim} fast_math={fast_math}: {time.time() - t:.1f} s")
+if scan is not None and k == 0:
+    from loco_warp.models.scan import tiled_bwd_kernel
+
+    for levers in ("default", "split4_cap128"):
+        if levers == "split4_cap128":
+            tiled_bwd_kernel(4, 128)
+        for block_dim in (64, 256):
+            for fast_math in (False, True):
+                wp.set_module_options({"block_dim": block_dim, "fast_math": fast_math}, module="loco_warp.models.scan")
+                t = time.time()
+                wp.compile_aot_module(scan, arch=args.arch)
+                print(f"aot loco_warp.models.scan {levers} block_dim={block_dim} fast_math={fast_math}: "
+                      f"{time.time() - t:.1f} s", flush=True)
