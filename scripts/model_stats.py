@@ -133,7 +133,7 @@ def main() -> None:
     p.add_argument("--repeats", type=positive_int, default=10)
     p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
     p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
-    p.add_argument("--profile", action="store_true", help="print the top CUDA kernels (CPU: operators) of rollout and training")
+    p.add_argument("--profile", action="store_true", help="print the top CUDA kernels (CPU: operators)")
     p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "fused", "chunked", "cpu"],
                    help="selective-scan implementation of the Mamba layers")
     p.add_argument("--scan_block", type=positive_int, default=256,
