@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import pytest
 import torch
 from rsl_rl.storage import RolloutStorage
@@ -14,6 +17,10 @@ from loco_warp.models.distributions import TanhGaussianDistribution
 from loco_warp.models.mamba import MambaBackbone, MambaLayer
 from loco_warp.models.scan import ChunkedScan, WarpScan, WarpTiledScan, scan_reference, selective_scan, set_fast_math
 
+HAS_CC = shutil.which(os.environ.get("CC") or "cc") is not None or shutil.which("gcc") is not None
+needs_cc = pytest.mark.skipif(not HAS_CC, reason="the compiled CPU scan needs a C compiler")
+CPU_SCAN = pytest.param("cpu", marks=needs_cc)
+
 
 def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -24,7 +31,8 @@ def _scan_inputs(bt=3, L=37, E=8, N=16, bias_shift=0.0, seed=0):
     return [u, dt, bias, A, B, C, f(E), f(bt, E, N)]
 
 
-@pytest.mark.parametrize("impl", [ChunkedScan.apply, CpuScan.apply, WarpScan.apply, WarpTiledScan.apply],
+@pytest.mark.parametrize("impl", [ChunkedScan.apply, pytest.param(CpuScan.apply, marks=needs_cc), WarpScan.apply,
+                                  WarpTiledScan.apply],
                          ids=["chunked", "cpu", "warp", "fused"])
 @pytest.mark.parametrize("bias_shift,L", [(0.0, 37), (3.0, 16), (6.0, 5), (0.0, 65), (0.0, 1)])
 def test_fast_scans_match_float64_reference(impl, bias_shift, L):
@@ -42,8 +50,9 @@ def test_fast_scans_match_float64_reference(impl, bias_shift, L):
         assert (a.double() - b).abs().max() <= 1e-4 * max(1.0, b.abs().max().item())
 
 
+@needs_cc
 def test_auto_picks_the_compiled_cpu_scan_on_the_cpu():
-    """The CPU's default is the compiled C scan (this machine and CI have a C compiler); fused on CUDA."""
+    """With a C compiler the CPU's default is the compiled C scan; fused on CUDA."""
     from loco_warp.models.cpu_scan import available
     from loco_warp.models.scan import auto_impl
 
@@ -82,7 +91,7 @@ def test_reference_scan_reset_starts_from_a_zero_state():
     assert torch.equal(y[[0, 2]], y3[[0, 2]]) and torch.equal(y[1, :7], y3[1, :7])
 
 
-@pytest.mark.parametrize("impl", ["chunked", "cpu", "warp", "fused"])
+@pytest.mark.parametrize("impl", ["chunked", CPU_SCAN, "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 5])
 def test_scans_with_resets_match_float64_reference(impl, L):
     """Episode starts inside a sequence (keep = 0, first token included): values and gradients; the fused
@@ -199,7 +208,7 @@ def test_scan_fast_math_is_set_by_the_policy_and_keeps_cpu_values():
         set_fast_math(False)
 
 
-@pytest.mark.parametrize("impl", ["chunked", "cpu", "warp", "fused"])
+@pytest.mark.parametrize("impl", ["chunked", CPU_SCAN, "warp", "fused"])
 @pytest.mark.parametrize("L", [37, 1])
 def test_gated_scan_matches_float64_reference(impl, L):
     """selective_scan(..., z=z) = y * SiLU(z) with its gradients, z a strided view (half of in_proj's output);
@@ -262,7 +271,7 @@ def test_warp_causal_conv_equals_conv1d(L, starts):
         assert (a.double() - b).abs().max() < 1e-5 * max(1.0, b.abs().max().item())
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "cpu", "fused"])
+@pytest.mark.parametrize("scan_impl", ["chunked", CPU_SCAN, "fused"])
 def test_episode_start_inside_a_call_equals_a_fresh_start(scan_impl):
     """Layers called on [episode A's tail ; episode B] with keep = 0 at B's first token give B exactly what a
     fresh call from the zero state gives (outputs, final states, the gradients into B's inputs), and A's part
@@ -286,7 +295,7 @@ def test_episode_start_inside_a_call_equals_a_fresh_start(scan_impl):
         assert (gx - gx_b).abs().max() < 1e-5 and gx[1, :start].abs().max() == 0.0
 
 
-@pytest.mark.parametrize("scan_impl", ["chunked", "cpu", "warp", "fused"])
+@pytest.mark.parametrize("scan_impl", ["chunked", CPU_SCAN, "warp", "fused"])
 def test_step_by_step_with_carried_state_equals_one_call(scan_impl):
     torch.manual_seed(0)
     net = MambaBackbone(16, num_layers=2, scan_impl=scan_impl)
