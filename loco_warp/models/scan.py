@@ -1,4 +1,4 @@
-"""Selective scan of Mamba-1 with an initial state, four implementations behind one contract:
+"""Selective scan of Mamba-1 with an initial state, five implementations behind one contract:
 
     y, h_L = selective_scan(u, dt, dt_bias, A, B, C, D, h0, keep=None, z=None)
 
@@ -26,9 +26,12 @@ it as part of the decay: no state and no gradient crosses a reset.
   blocks reduce dB and dC over channels token by token (no per-channel terms in memory), and optionally the
   Mamba gate fused in (``z``: returns ``y * SiLU(z)``). H100, 512 x 1560 x 256, fwd + bwd: 43.8 vs 63.6 ms.
 
+* :class:`loco_warp.models.cpu_scan.CpuScan` (``impl="cpu"``) -- ChunkedScan's algorithm as compiled C for the
+  CPU (OpenMP over the trajectories, SIMD over the states); built on first use when a C compiler exists.
+
 With ``z`` the other implementations apply the gate in torch. ``impl="auto"`` (:func:`auto_impl`) picks
-WarpTiledScan on CUDA when ``N == 16`` (the compiled state width) and the inputs are fp32, else ChunkedScan
-(also on the CPU, where torch's chunked loop is as fast as the single-threaded Warp CPU kernels).
+WarpTiledScan on CUDA when ``N == 16`` (the compiled state width) and the inputs are fp32, CpuScan on the CPU
+(fp32, a C compiler present), else ChunkedScan.
 """
 
 from __future__ import annotations
