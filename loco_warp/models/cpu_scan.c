@@ -19,15 +19,25 @@ static inline void softplus_row(float *out, const float *x, const float *bias, i
     }
 }
 
-void scan_fwd(int bt, int L, int E, int N, int chunk, const float *u, const float *dt, const float *dt_bias,
-              const float *A, const float *B, const float *C, const float *D, const float *h0, const float *keep,
-              float *y, float *hL, float *ckpt, int nthreads) {
+/* Returns 0, or 1 when a workspace could not be allocated. */
+int scan_fwd(int bt, int L, int E, int N, int chunk, const float *u, const float *dt, const float *dt_bias,
+             const float *A, const float *B, const float *C, const float *D, const float *h0, const float *keep,
+             float *y, float *hL, float *ckpt, int nthreads) {
     const int nck = (L + chunk - 1) / chunk;
+    int failed = 0;
 #pragma omp parallel num_threads(nthreads)
     {
     float *dbuf = malloc(sizeof(float) * (size_t)E); /* Delta of one token's channels */
+    if (!dbuf) {
+#pragma omp atomic write
+        failed = 1;
+    }
 #pragma omp for schedule(static)
     for (int b = 0; b < bt; ++b) {
+        int f;
+#pragma omp atomic read
+        f = failed;
+        if (f) continue;
         float *h = hL + (size_t)b * E * N;
         memcpy(h, h0 + (size_t)b * E * N, sizeof(float) * E * N);
         for (int t = 0; t < L; ++t) {
@@ -54,6 +64,7 @@ void scan_fwd(int bt, int L, int E, int N, int chunk, const float *u, const floa
     }
     free(dbuf);
     }
+    return failed;
 }
 
 /* Gradients of u, dt (through the softplus), B, C and of the initial state (gh0), and per-trajectory partial
@@ -78,7 +89,10 @@ int scan_bwd(int bt, int L, int E, int N, int chunk, const float *u, const float
         }
 #pragma omp for schedule(static)
         for (int b = 0; b < bt; ++b) {
-            if (failed) continue;
+            int f;
+#pragma omp atomic read
+            f = failed;
+            if (f) continue;
             float *g = gh0 + (size_t)b * E * N; /* adjoint of the state after the tokens done so far */
             if (ghL) memcpy(g, ghL + (size_t)b * E * N, sizeof(float) * E * N);
             else memset(g, 0, sizeof(float) * E * N);

@@ -58,7 +58,7 @@ def _build() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(so))
     i, p = ctypes.c_int, ctypes.c_void_p
     lib.scan_fwd.argtypes = [i] * 5 + [p] * 12 + [i]
-    lib.scan_fwd.restype = None
+    lib.scan_fwd.restype = ctypes.c_int
     lib.scan_bwd.argtypes = [i] * 5 + [p] * 17 + [i]
     lib.scan_bwd.restype = ctypes.c_int
     return lib
@@ -96,12 +96,13 @@ class CpuScan(torch.autograd.Function):
         n = A.shape[-1]
         xs = [_f32(x) for x in (u, dt, dt_bias, A, B, C, D, h0)]
         kp = None if keep is None else _f32(keep)
-        y = torch.empty(bt, L, e)
-        hL = torch.empty(bt, e, n)
+        f32 = torch.float32
+        y, hL = torch.empty(bt, L, e, dtype=f32), torch.empty(bt, e, n, dtype=f32)
         need_grad = any(ctx.needs_input_grad[:8])
-        ckpt = torch.empty(bt, (L + chunk - 1) // chunk, e, n) if need_grad else None
-        threads = torch.get_num_threads()
-        _lib.scan_fwd(bt, L, e, n, chunk, *(_ptr(x) for x in xs), _ptr(kp), _ptr(y), _ptr(hL), _ptr(ckpt), threads)
+        ckpt = torch.empty(bt, (L + chunk - 1) // chunk, e, n, dtype=f32) if need_grad else None
+        if _lib.scan_fwd(bt, L, e, n, chunk, *(_ptr(x) for x in xs), _ptr(kp), _ptr(y), _ptr(hL), _ptr(ckpt),
+                         torch.get_num_threads()):
+            raise MemoryError("the CPU scan's forward could not allocate its workspace")
         if need_grad:
             ctx.chunk, ctx.has_keep = chunk, kp is not None
             ctx.save_for_backward(*xs[:7], ckpt, *([kp] if kp is not None else []))
@@ -116,7 +117,7 @@ class CpuScan(torch.autograd.Function):
         gy = torch.zeros_like(u) if gy is None else _f32(gy)
         ghL = None if gh_last is None else _f32(gh_last)
         gu, gdt, gB, gC = torch.empty_like(u), torch.empty_like(dt), torch.empty_like(B), torch.empty_like(C)
-        gA_part, gh0 = torch.empty(bt, e, n), torch.empty(bt, e, n)
+        gA_part, gh0 = torch.empty(bt, e, n, dtype=torch.float32), torch.empty(bt, e, n, dtype=torch.float32)
         failed = _lib.scan_bwd(bt, L, e, n, ctx.chunk, *(_ptr(x) for x in (u, dt, dt_bias, A, B, C, D, kp, ckpt,
                                                                              gy, ghL, gu, gdt, gA_part, gB, gC, gh0)),
                                torch.get_num_threads())
