@@ -744,7 +744,7 @@ class WarpTiledScan(torch.autograd.Function):
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
     """What ``impl="auto"`` runs: the fused Warp kernels on CUDA (H100: fwd+bwd 44 ms vs 64 for "warp"); on the
     CPU the compiled C scan (:mod:`loco_warp.models.cpu_scan`; 2-core CPU, 16 x 1560 x 128: fwd+bwd 210 vs 942 ms
-    than "chunked") when a C compiler built it, else torch's chunked loop (the single-threaded Warp CPU device is
+    for "chunked") when a C compiler built it, else torch's chunked loop (the single-threaded Warp CPU device is
     slower than both)."""
     if is_cuda:
         return "fused" if n_state == N_STATE and dtype == torch.float32 else "chunked"
