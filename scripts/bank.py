@@ -1,0 +1,125 @@
+"""Bank a training run's progress in the repository, so that it outlives the machine that trained it.
+
+    python scripts/bank.py RUN_DIR --into pretrained/thin_obstacle/mamba --where "NVIDIA H200"
+
+``RUN_DIR`` is a run folder (``config.json``, event files, ``model_<it>.pt``), or a checkpoint file with a
+``config.json`` and the event files beside it. The bank folder then holds:
+
+- ``model_<it>.pt``: the newest checkpoint, with its optimizer state (``train.py --checkpoint BANK`` resumes it);
+  the previous one is removed only after the new one is in place;
+- ``config.json``: the resolved config of the run that wrote it (``evaluate.py --checkpoint BANK`` reads it);
+- ``runs/<segment>/``: ``config.json`` and event files of every banked segment, so ``plot.py BANK`` draws the
+  whole run as one curve (each resumed segment names its parent segment in ``resumed_from``);
+- ``RECORD.md`` / ``record.json``: which iterations ran where, with how many envs, for how long.
+
+Banking the same segment again (a run that advanced since) replaces that segment's entry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import shutil
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from loco_warp.checkpoints import checkpoint_iteration
+from loco_warp.cli import UserError, run_main
+
+
+def _segment_files(run_dir: str) -> tuple[str, list[str]]:
+    cfg = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(cfg):
+        raise UserError(f"'{run_dir}' has no config.json")
+    events = sorted(glob.glob(os.path.join(run_dir, "events.out.tfevents*")))
+    return cfg, events
+
+
+def _load_record(bank: str) -> list[dict]:
+    path = os.path.join(bank, "record.json")
+    if not os.path.isfile(path):
+        return []
+    with open(path) as f:
+        return json.load(f)
+
+
+def _write_record(bank: str, record: list[dict]) -> None:
+    tmp = os.path.join(bank, "record.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=2)
+    os.replace(tmp, os.path.join(bank, "record.json"))
+    lines = ["# Banked run", "", "| segment | where | envs | iterations | env-steps | wall-clock |",
+             "|---|---|---:|---|---:|---:|"]
+    total_steps = 0
+    for r in record:
+        steps = (r["iteration_to"] - r["iteration_from"]) * r["num_envs"] * r["num_steps_per_env"]
+        total_steps += steps
+        lines.append(f"| {r['segment']} | {r['where']} | {r['num_envs']} | {r['iteration_from']} -> "
+                     f"{r['iteration_to']} | {steps:,} | {r['wall_clock_s'] / 60:.1f} min |")
+    lines += ["", f"In all: {record[-1]['iteration_to'] if record else 0} iterations, {total_steps:,} env-steps.", ""]
+    with open(os.path.join(bank, "RECORD.md"), "w") as f:
+        f.write("\n".join(lines))
+
+
+def bank_run(source: str, bank: str, where: str) -> str:
+    """File ``source`` (run folder or checkpoint) into ``bank``; returns the banked checkpoint's path."""
+    from loco_warp.cli import load_checkpoint, resolve_checkpoint
+
+    ckpt_path = resolve_checkpoint(source)
+    run_dir = source if os.path.isdir(source) else os.path.dirname(os.path.abspath(source))
+    cfg_path, events = _segment_files(run_dir)
+    ckpt = load_checkpoint(ckpt_path)  # refuses a truncated or corrupt file before anything is replaced
+    it = int(ckpt.get("iter", checkpoint_iteration(ckpt_path)))
+    with open(cfg_path) as f:
+        cfg = json.load(f)
+    os.makedirs(bank, exist_ok=True)
+    record = _load_record(bank)
+    segment = os.path.basename(os.path.normpath(run_dir))
+    if segment == os.path.basename(os.path.normpath(bank)):
+        raise UserError(f"run folder '{run_dir}' has the bank's own name; rename it first")
+    resumed = cfg.get("resumed_from") if isinstance(cfg.get("resumed_from"), dict) else None
+    earlier = [r for r in record if r["segment"] != segment]
+    if resumed and resumed.get("run") == os.path.basename(os.path.normpath(bank)) and earlier:
+        resumed["run"] = earlier[-1]["segment"]  # resumed from the bank: its parent is the bank's newest segment
+    seg_dir = os.path.join(bank, "runs", segment)
+    if os.path.isdir(seg_dir):
+        shutil.rmtree(seg_dir)
+    os.makedirs(seg_dir)
+    with open(os.path.join(seg_dir, "config.json"), "w") as f:
+        json.dump(cfg, f, indent=2)
+    for e in events:
+        shutil.copy2(e, seg_dir)
+    # The new checkpoint lands under a temporary name, then replaces the old ones: never no checkpoint.
+    dest = os.path.join(bank, f"model_{it}.pt")
+    tmp = dest + ".tmp"
+    shutil.copy2(ckpt_path, tmp)
+    os.replace(tmp, dest)
+    for old in glob.glob(os.path.join(bank, "model_*.pt")):
+        if os.path.abspath(old) != os.path.abspath(dest):
+            os.remove(old)
+    with open(os.path.join(bank, "config.json"), "w") as f:
+        json.dump(cfg, f, indent=2)
+    start = int(resumed.get("iteration", 0)) if resumed else 0
+    wall = float(ckpt.get("infos", {}).get("wall_clock_s", 0.0) or 0.0) if isinstance(ckpt.get("infos"), dict) else 0.0
+    parent_wall = float(resumed.get("wall_clock_s", 0.0)) if resumed else 0.0
+    entry = {"segment": segment, "where": where, "num_envs": int(cfg["env"]["num_envs"]),
+             "num_steps_per_env": int(cfg["rsl_rl"]["num_steps_per_env"]),
+             "iteration_from": start, "iteration_to": it, "wall_clock_s": max(0.0, wall - parent_wall)}
+    _write_record(bank, [*earlier, entry])
+    return dest
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", help="run folder or checkpoint file")
+    p.add_argument("--into", required=True, help="bank folder, e.g. pretrained/thin_obstacle/mamba")
+    p.add_argument("--where", required=True, help="device that trained it, e.g. 'NVIDIA H200' or '2-core CPU'")
+    args = p.parse_args()
+    print(f"banked {bank_run(args.source, args.into, args.where)}")
+
+
+if __name__ == "__main__":
+    run_main(main)
