@@ -174,8 +174,33 @@ class RewardTerm:
 
 
 @dataclass(kw_only=True)
+class TerminationTerm:
+    """One named episode end: ``func(env, **params) -> bool [N]``, evaluated for every env after each control step."""
+
+    func: Callable[..., Any]
+    """``func(env, **params) -> [N]`` bool tensor: True where the episode ends."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``func``."""
+    time_out: bool = False
+    """True: a time limit -- the episode is truncated and reported in ``extras["time_outs"]`` (PPO bootstraps the
+    value of its last state); False: a failure (terminated, no bootstrap)."""
+
+
+@dataclass(kw_only=True)
+class EventTerm:
+    """One named reset event: ``func(env, env_mask, **params)`` for the envs in ``env_mask`` ``[N]`` (bool), run at
+    every reset after the robot was placed at its spawn pose."""
+
+    func: Callable[..., Any]
+    """``func(env, env_mask, **params) -> None``; must leave the envs outside ``env_mask`` untouched."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``func``."""
+
+
+@dataclass(kw_only=True)
 class TerminationCfg:
-    """Episode ends (falls and unrecoverable collisions terminate; the time limit truncates)."""
+    """Episode ends: the default termination terms (``loco_warp.mdp.default_terminations``: ``fall`` and ``stuck``
+    terminate, ``time_out`` truncates) take the thresholds below; ``terms`` adds, replaces or removes terms."""
 
     min_base_height: float = 0.14
     """Fall when the base is lower than this above the ground [m]."""
@@ -190,6 +215,10 @@ class TerminationCfg:
     """Forward progress below which a robot in continuous obstacle contact counts as stuck [m]."""
     collision_force: float = 1.0
     """Robot-obstacle contact force that counts as a collision [N]."""
+    terms: dict[str, TerminationTerm | None] = field(default_factory=dict)
+    """The task's termination terms, added to the defaults (a term of the same name replaces the default's, None
+    removes it). Each term's episode ends are logged as ``Episode/term_<name>`` and flagged in
+    ``extras["episodes"][<name>]``."""
 
 
 @dataclass(kw_only=True)
@@ -262,7 +291,10 @@ class EnvCfg:
     """Weights replacing those of the resolved terms by name, e.g. ``--set "env.reward_weights={'energy': -1e-3}"``
     (an unknown name is an error)."""
     terminations: TerminationCfg = field(default_factory=TerminationCfg)
-    """Fall / collision / time-out rules."""
+    """Fall / collision / time-out rules and the task's termination terms."""
+    events: dict[str, EventTerm | None] = field(default_factory=dict)
+    """The task's reset events, run after the defaults (``loco_warp.mdp.default_events``: ``obstacles``, then
+    ``domain_rand``); a term of the same name replaces the default's in its place, None removes it."""
     steps_per_iteration: int = 24
     """Control steps per learning iteration (set by the runner; drives the curricula)."""
     spawn_yaw_range: float = 0.1

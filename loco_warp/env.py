@@ -15,6 +15,11 @@ offsets: ``target = default_pose + action_scale * action``, tracked by the PD dr
 Sensor latency (domain randomization) delays the sensed part of ``proprio`` and ``depth`` by a per-env
 whole number of control steps; the action part is never delayed.
 
+Episode ends are named termination terms (``EnvCfg.terminations``, :func:`loco_warp.mdp.termination_terms`),
+resets run named events (``EnvCfg.events``, :func:`loco_warp.mdp.event_terms`), rewards are named reward terms.
+A control step: actions -> physics -> state check (NaN / solver overflow) -> contact bookkeeping (collision count,
+stuck tracker) -> termination terms -> reward terms -> reset of the done envs -> observations.
+
 Everything in :meth:`step` is batched over envs; the only host synchronisation is one ``any(dones)``.
 """
 
@@ -33,7 +38,7 @@ from .config import EnvCfg
 from .faults import FaultInjector
 from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
 from .robot import RobotCfg
-from .sim import PARK_Z, SOLVER_LIMIT_BITS, Simulation
+from .sim import SOLVER_LIMIT_BITS, Simulation
 
 PROPRIO_FRAME = 31
 """Values per proprioceptive frame: quat 4 + angular velocity 3 + joint positions 12 + action 12."""
@@ -67,6 +72,12 @@ class LocoEnv(VecEnv):
         self.robot = robot
         self.reward_terms = mdp.reward_terms(cfg.reward_preset, cfg.rewards, cfg.reward_weights)
         """Resolved reward terms: the preset's plus the task's."""
+        self.termination_terms = mdp.termination_terms(cfg.terminations)
+        """Resolved termination terms: the defaults with the task's ``terminations.terms`` applied."""
+        self.event_terms = mdp.event_terms(cfg.events)
+        """Resolved reset events, in the order they run: the defaults with the task's ``events`` applied."""
+        self._failure_terms = [(k, t) for k, t in self.termination_terms.items() if not t.time_out]
+        self._time_out_terms = [(k, t) for k, t in self.termination_terms.items() if t.time_out]
         self.device = resolve_device(cfg.device)
         self.num_envs = n = cfg.num_envs
         self.num_actions = robot.num_joints
@@ -81,7 +92,8 @@ class LocoEnv(VecEnv):
         self.default_joint_pos = torch.tensor(robot.default_joint_pos, device=dev)
         self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
         self.common_step_counter = 0
-        self._last_inertial_step: int | None = None  # control step of the last mass/inertia redraw
+        self.last_inertial_step: int | None = None  # control step of the last mass/inertia redraw
+        self.shapes_changed = False  # an event changed shapes and the solver was not notified yet
         self.actions = torch.zeros(n, self.num_actions, device=dev)
 
         cc = cfg.camera
@@ -98,9 +110,15 @@ class LocoEnv(VecEnv):
         self.tile_col = torch.zeros(n, dtype=torch.long, device=dev)
         self.episode_sums = {name: torch.zeros(n, device=dev) for name in self.reward_terms}
         self.episode_return = torch.zeros(n, device=dev)
-        self.collisions = torch.zeros(n, device=dev)
-        self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)
-        self.contact_start_x = torch.zeros(n, device=dev)
+        self.collisions = torch.zeros(n, device=dev)  # control steps of the episode with obstacle contact
+        self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)  # consecutive steps in obstacle contact
+        self.contact_start_x = torch.zeros(n, device=dev)  # base x where the current obstacle contact began [m]
+        self.obstacle_force = torch.zeros(n, device=dev)  # robot-obstacle contact force of the last step [N]
+        self.trunk_ground_force = torch.zeros(n, device=dev)  # trunk-ground contact force of the last step [N]
+        self._no_env = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.term_dones = {name: self._no_env for name in self.termination_terms}
+        """Per termination term, ``[N]`` bool: the episodes it ended on the last step (each end credited to one)."""
+        self.term_fall = self.term_stuck = self.term_failure = self._no_env
         self.nan_resets_total = torch.zeros((), dtype=torch.long, device=dev)  # bad envs reset, running (no sync)
         self.solver_limit_steps = torch.zeros(n, device=dev)  # steps of the episode where the solver hit its limit
         self.depth_faults_total = torch.zeros((), dtype=torch.long, device=dev)  # frames with NaN/Inf depth
@@ -154,9 +172,10 @@ class LocoEnv(VecEnv):
             self._move_obstacles()
         self.faults.inject_state(self.sim)  # after the physics step, as a real fault would appear
 
-        terminated, bad = self._check_terminations()
+        bad = self._check_state()
         self.nan_resets_total += bad.sum()
-        truncated = (self.episode_length_buf >= self.max_episode_length) & ~terminated
+        self._update_contacts()
+        terminated, truncated = self._check_terminations(bad)
         rewards = self._compute_rewards(bad)
         self.episode_return += rewards
         dones = terminated | truncated
@@ -216,9 +235,21 @@ class LocoEnv(VecEnv):
         """Distance walked along +x since the episode start [m]."""
         return self.base_pos[:, 0] - self.origin[:, 0]
 
+    @property
+    def base_height(self) -> torch.Tensor:
+        """Base height above the ground under it [m]."""
+        return self.base_pos[:, 2] - self.terrain.height_at(self.base_pos[:, :2])
+
+    @property
+    def base_tilt(self) -> torch.Tensor:
+        """Angle between the base z axis and world up [rad]."""
+        up = quat_rotate(torch.nan_to_num(self.base_quat), self._world_up)
+        return torch.acos(up[:, 2].clamp(-1.0, 1.0))
+
     # ------------------------------------------------------------------------------------------
-    def _check_terminations(self) -> tuple[torch.Tensor, torch.Tensor]:
-        tc = self.cfg.terminations
+    def _check_state(self) -> torch.Tensor:
+        """``[N]`` bool: envs whose state is unusable (non-finite or huge joint state, contact/constraint capacity
+        overflow); they get reward 0, are reset and are credited to no termination term ("nan")."""
         q, qd = self.sim.joint_q, self.sim.joint_qd
         # Capacity overflows make the state suspect; the solver's iteration-limit bits do not (a walking policy
         # met them in ~5% of its episodes, state finite and calm: they ended those episodes as "NaN" before).
@@ -226,20 +257,42 @@ class LocoEnv(VecEnv):
         self.solver_limit_steps += ((overflow & SOLVER_LIMIT_BITS) != 0).float()
         bad = ~(torch.isfinite(q).all(dim=1) & torch.isfinite(qd).all(dim=1)) | ((overflow & ~SOLVER_LIMIT_BITS) != 0)
         bad |= (q.abs() > 1e4).any(dim=1) | (qd.abs() > 1e3).any(dim=1)  # positions [m], quat, joint angles [rad]
-        quat = torch.nan_to_num(self.base_quat)
-        up = quat_rotate(quat, self._world_up)
-        tilt = torch.acos(up[:, 2].clamp(-1.0, 1.0))
-        height = self.base_pos[:, 2] - self.terrain.height_at(self.base_pos[:, :2])
-        obstacle_f, ground_f = self.sim.contact_forces()
-        in_contact = obstacle_f > tc.collision_force
+        return bad
+
+    def _update_contacts(self) -> None:
+        """Contact bookkeeping of the step: contact forces, the episode's collision count and the stuck tracker
+        (consecutive steps in obstacle contact, base x where the contact began)."""
+        self.obstacle_force, self.trunk_ground_force = self.sim.contact_forces()
+        in_contact = self.obstacle_force > self.cfg.terminations.collision_force
         self.collisions += in_contact.float()
         self.contact_steps = torch.where(in_contact, self.contact_steps + 1, torch.zeros_like(self.contact_steps))
         self.contact_start_x = torch.where(self.contact_steps == 1, self.base_pos[:, 0], self.contact_start_x)
-        since_contact = self.base_pos[:, 0] - self.contact_start_x
-        stuck = (self.contact_steps >= tc.stuck_steps) & (since_contact < tc.stuck_distance)
-        fall = (height < tc.min_base_height) | (tilt > tc.max_tilt) | (ground_f > tc.trunk_contact_force)
-        self.term_fall, self.term_stuck = fall & ~bad, stuck & ~bad & ~fall
-        return fall | stuck | bad, bad
+
+    def _term(self, name: str, term) -> torch.Tensor:
+        out = term.func(self, **term.params)
+        if out.shape != (self.num_envs,) or out.dtype != torch.bool:
+            raise ValueError(f"termination term '{name}' returned {out.dtype} {tuple(out.shape)}, "
+                             f"expected torch.bool ({self.num_envs},)")
+        return out
+
+    def _check_terminations(self, bad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Evaluate the termination terms; ``(terminated, truncated)`` ``[N]`` bool, disjoint. Each episode end is
+        credited to one term (:attr:`term_dones`): the first failure term that fired, else the first time-out
+        term; ``bad`` envs terminate, credited to none."""
+        ended = bad
+        done = {}
+        for name, term in self._failure_terms:
+            hit = self._term(name, term) & ~ended
+            done[name], ended = hit, ended | hit
+        terminated = ended
+        for name, term in self._time_out_terms:
+            hit = self._term(name, term) & ~ended
+            done[name], ended = hit, ended | hit
+        self.term_dones = {name: done[name] for name in self.termination_terms}
+        self.term_fall = done.get("fall", self._no_env)
+        self.term_stuck = done.get("stuck", self._no_env)
+        self.term_failure = terminated & ~bad
+        return terminated, ended & ~terminated
 
     def _compute_rewards(self, bad: torch.Tensor | None = None) -> torch.Tensor:
         """``sum_k weight_k * term_k`` per env ``[N]``; 0 for the envs in ``bad`` (NaN/overflow, about to reset)."""
@@ -268,8 +321,8 @@ class LocoEnv(VecEnv):
         log["length"] = mean(self.episode_length_buf.float())
         for name, s in self.episode_sums.items():
             log[f"rew_{name}"] = mean(s)
-        log["term_fall"] = (self.term_fall & dones).float().sum() / cnt
-        log["term_stuck"] = (self.term_stuck & dones).float().sum() / cnt
+        for name, ended in {"fall": self.term_fall, "stuck": self.term_stuck, **self.term_dones}.items():
+            log[f"term_{name}"] = (ended & dones).float().sum() / cnt  # share of the ended episodes
         log["nan_resets"] = bad.float().sum()
         # share of the episode's steps in which the solver stopped at its iteration limit
         log["solver_iteration_limit"] = mean(self.solver_limit_steps / self.episode_length_buf.clamp(min=1))
@@ -288,6 +341,8 @@ class LocoEnv(VecEnv):
             "nan": bad.clone(),
             "met_obstacle": self._met_obstacle(),
         }
+        for name, ended in self.term_dones.items():  # one flag per termination term ("fall" and "stuck" above)
+            self.extras["episodes"].setdefault(name, ended.clone())
         if not self.terrain.flat:
             log["terrain_level"] = self.tile_row.float().mean()
 
@@ -353,8 +408,11 @@ class LocoEnv(VecEnv):
         newton.eval_fk(self.sim.model, self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.state_0,
                        mask=self._fk_mask)
 
-        self._sample_obstacles(mask)
-        self._sample_physics(mask)
+        for event in self.event_terms.values():
+            event.func(self, mask, **event.params)
+        if self.shapes_changed:
+            self.sim.notify_shapes()
+            self.shapes_changed = False
 
         zero = torch.zeros_like(self.episode_return)
         self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
@@ -368,42 +426,10 @@ class LocoEnv(VecEnv):
         self.action_hist = torch.where(m[:, :, None], torch.zeros_like(self.action_hist), self.action_hist)
         self._reset_mask_pending = mask
 
-    def _uniform(self, lo_hi: tuple[float, float], *shape: int) -> torch.Tensor:
+    def uniform(self, lo_hi: tuple[float, float], *shape: int) -> torch.Tensor:
+        """Uniform samples in ``[lo, hi)`` of the given shape from the env's generator."""
         lo, hi = lo_hi
         return lo + (hi - lo) * torch.rand(*shape, device=self.device, generator=self.gen)
-
-    def _sample_obstacles(self, mask: torch.Tensor) -> None:
-        k = self.sim.num_obstacles
-        if k == 0:
-            return
-        oc, n, dev, g, u = self.cfg.obstacles, self.num_envs, self.device, self.gen, self._uniform
-        n_active = round(self.obstacle_density * k)
-        rank = torch.argsort(torch.rand(n, k, device=dev, generator=g), dim=1).argsort(dim=1)
-        active = rank < n_active
-        dx, dy = u(oc.x_range, n, k), u(oc.y_range, n, k)
-        # clear_radius: a center inside the circle around the spawn point moves along +x onto the circle.
-        r2 = oc.clear_radius**2
-        dx = torch.where(dx * dx + dy * dy < r2, torch.sqrt((r2 - dy * dy).clamp(min=0.0)), dx)
-        x = self.origin[:, None, 0] + dx
-        y = self.origin[:, None, 1] + dy
-        thick = u(oc.thickness, n, k)
-        height = u(oc.height, n, k)
-        is_pole = torch.arange(k, device=dev)[None, :] < round(oc.pole_fraction * k)
-        length = torch.where(is_pole, thick, u(oc.wall_length, n, k))
-        yaw = torch.where(is_pole, torch.zeros_like(thick), u((-oc.yaw_range, oc.yaw_range), n, k))
-        ground = self.terrain.height_at(torch.stack([x, y], -1).view(-1, 2)).view(n, k)
-        z = torch.where(active, ground + 0.5 * height, torch.full_like(height, PARK_Z))
-        half = torch.stack([0.5 * thick, 0.5 * length, 0.5 * height], dim=-1)
-        xform = torch.cat([torch.stack([x, y, z], -1), yaw_quat(yaw.view(-1)).view(n, k, 4)], dim=-1)
-        self.sim.set_obstacles(mask, xform, half)
-        self.obstacle_active = torch.where(mask[:, None], active, self.obstacle_active)
-        if oc.speed[1] > 0.0:
-            speed = u(oc.speed, n, 1)
-            heading = u((-math.pi, math.pi), n, k)
-            vel = torch.stack([torch.cos(heading), torch.sin(heading)], -1) * speed[..., None]
-            self.obstacle_vel = torch.where(mask[:, None, None], vel, self.obstacle_vel)
-        if not self.cfg.domain_rand.enabled:
-            self.sim.notify_shapes()  # otherwise _sample_physics notifies once for both
 
     def _move_obstacles(self) -> None:
         """Advance moving obstacles by one control step; they bounce off the borders of the course."""
@@ -420,41 +446,6 @@ class LocoEnv(VecEnv):
         new = torch.where(self.obstacle_active[..., None], new, xform)
         self.sim.set_obstacles(torch.ones(self.num_envs, dtype=torch.bool, device=self.device), new, half)
         self.sim.notify_shapes()
-
-    def _sample_physics(self, mask: torch.Tensor) -> None:
-        dr, n, r, u = self.cfg.domain_rand, self.num_envs, self.robot, self._uniform
-        if not dr.enabled:
-            return
-
-        b = self.sim.bodies_per_world
-        sel = lambda new, old: torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)
-        self.kp = sel(u(dr.kp, n), self.kp)
-        self.kd = sel(u(dr.kd, n), self.kd)
-        self.motor_friction = sel(u(dr.motor_friction, n), self.motor_friction)
-        self.motor_strength = sel(u(dr.motor_strength, n), self.motor_strength)
-        self.friction = sel(u(dr.friction, n), self.friction)
-        # Mass and inertia: at most one redraw per inertial_interval steps (the solver's set_const is costly).
-        step = self.common_step_counter
-        last = self._last_inertial_step
-        redraw = dr.inertial_interval <= 1 or last is None or step - last >= dr.inertial_interval
-        if redraw:
-            self._last_inertial_step = step
-            self.mass_scale = sel(u(dr.mass_scale, n, b), self.mass_scale)
-            self.inertia_scale = sel(u(dr.inertia_scale, n, b), self.inertia_scale)
-        steps = torch.round(u(dr.latency, n) / self.control_dt).long().clamp(0, self.max_delay)
-        self.delay = sel(steps, self.delay)
-        j = self.num_actions
-        s = self.motor_strength[:, None].expand(n, j)
-        self.sim.set_physics_params(
-            mask,
-            kp=self.kp[:, None] * s,
-            kd=self.kd[:, None] * s + self.motor_friction[:, None],
-            effort=r.effort_limit * s,
-            mass_scale=self.mass_scale,
-            inertia_scale=self.inertia_scale,
-            friction=self.friction,
-            inertial=redraw,
-        )
 
     # ------------------------------------------------------------------------------------------
     def _compute_observations(self) -> TensorDict:

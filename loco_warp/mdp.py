@@ -1,4 +1,17 @@
-"""Reusable reward terms ``term(env, **params) -> [N]`` and the named reward presets built from them.
+"""The MDP's named terms: reward terms and presets, termination terms, reset events.
+
+* reward terms ``term(env, **params) -> [N]`` float, weighted and summed (:func:`reward_terms`);
+* termination terms ``term(env, **params) -> [N]`` bool, each a failure or a time-out (:func:`termination_terms`;
+  defaults :func:`default_terminations`);
+* reset events ``event(env, env_mask, **params)``, run in order for the envs being reset (:func:`event_terms`;
+  defaults :func:`default_events`).
+
+A task adds, replaces (same name) or removes (None, for terminations and events) terms in its config:
+``EnvCfg.rewards``, ``EnvCfg.terminations.terms``, ``EnvCfg.events``. Terms are batched over envs (torch) and
+must not synchronise with the host.
+
+Rewards
+-------
 
 The paper's reward is ``r = v_x + 0.005 * (-||tau||^2) + 0.1 * alive``. Taken literally (``||tau||^2`` of the
 instantaneous torques, in N^2*m^2), a standing A1 earns about -0.28 per control step and random actions about
@@ -26,9 +39,12 @@ Torques are the applied (clamped) joint torques. Task configs may add or replace
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import torch
+
+from .math_utils import yaw_quat
 
 
 def forward_velocity(env, max_speed: float | None = None) -> torch.Tensor:
@@ -79,6 +95,17 @@ def failure(env) -> torch.Tensor:
     return (env.term_fall | env.term_stuck).float()
 
 
+def terminated_by(env, terms: tuple[str, ...] | None = None) -> torch.Tensor:
+    """1 on the control step an episode ends by one of the termination terms named in ``terms`` (None: by any
+    failure term, i.e. not a time-out; an episode's end is credited to one term, see :func:`termination_terms`)."""
+    if terms is None:
+        return env.term_failure.float()
+    out = torch.zeros(env.num_envs, device=env.device)
+    for name in terms:
+        out += env.term_dones[name].float()
+    return out
+
+
 def lateral_velocity(env) -> torch.Tensor:
     """Squared lateral base velocity [m^2/s^2] (optional shaping term)."""
     return env.base_lin_vel_world[:, 1] ** 2
@@ -116,7 +143,7 @@ def paper_literal_rewards() -> dict:
 
 
 def locotransformer_rewards() -> dict:
-    """The terms of the public LocoTransformer code (REFERENCE_CODE_NOTES.md)."""
+    """The terms of the public LocoTransformer code (the code LocoMamba builds on)."""
     return {
         "forward_velocity": _term(capped_forward_progress, 1.0, target_speed=1.0),
         "vertical_velocity": _term(vertical_velocity, -1.0),
@@ -149,3 +176,162 @@ def reward_terms(preset: str, extra: dict, weights: dict[str, float] | None = No
         terms[name] = dataclasses.replace(terms[name], weight=float(w))
     return terms
 
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Termination terms: ``term(env, **params) -> [N]`` bool
+def base_fallen(env, min_base_height: float, max_tilt: float, trunk_contact_force: float) -> torch.Tensor:
+    """The base is lower than ``min_base_height`` above the ground under it [m], tilted more than ``max_tilt``
+    from world up [rad], or the trunk touches the ground with more than ``trunk_contact_force`` [N]."""
+    return ((env.base_height < min_base_height) | (env.base_tilt > max_tilt)
+            | (env.trunk_ground_force > trunk_contact_force))
+
+
+def stuck_at_obstacle(env, steps: int, distance: float) -> torch.Tensor:
+    """In obstacle contact for ``steps`` consecutive control steps while the base moved less than ``distance``
+    along +x since the contact began [m] (the env's contact tracker, ``env.contact_steps``)."""
+    return (env.contact_steps >= steps) & (env.base_pos[:, 0] - env.contact_start_x < distance)
+
+
+def episode_time_out(env) -> torch.Tensor:
+    """The episode reached ``env.max_episode_length`` control steps (``EnvCfg.episode_length``); a time-out term."""
+    return env.episode_length_buf >= env.max_episode_length
+
+
+def default_terminations(tc) -> dict:
+    """The default termination terms with the thresholds of ``tc`` (:class:`~loco_warp.config.TerminationCfg`):
+    ``fall`` (:func:`base_fallen`) and ``stuck`` (:func:`stuck_at_obstacle`) terminate, ``time_out``
+    (:func:`episode_time_out`) truncates."""
+    from .config import TerminationTerm
+
+    return {
+        "fall": TerminationTerm(func=base_fallen, params=dict(
+            min_base_height=tc.min_base_height, max_tilt=tc.max_tilt, trunk_contact_force=tc.trunk_contact_force)),
+        "stuck": TerminationTerm(func=stuck_at_obstacle, params=dict(steps=tc.stuck_steps,
+                                                                     distance=tc.stuck_distance)),
+        "time_out": TerminationTerm(func=episode_time_out, time_out=True),
+    }
+
+
+EPISODE_KEYS = ("done", "return", "distance", "collisions", "length", "nan", "met_obstacle")
+"""Keys of ``extras["episodes"]`` that are not termination terms (a term may not take one of these names)."""
+
+
+def termination_terms(tc) -> dict:
+    """The default terms (:func:`default_terminations`) with the task's ``tc.terms`` applied by name: a new name
+    is added after the defaults, a known one is replaced in its place, None removes it.
+
+    The env evaluates every term after each control step. An episode ends where any term fires; its end is
+    credited to one term: the first failure term that fired in this order, else the first time-out term. A
+    NaN/overflow env ("nan") is credited to none."""
+    terms = default_terminations(tc)
+    for name, term in tc.terms.items():
+        if name in EPISODE_KEYS:
+            raise ValueError(f"termination term '{name}': the name is taken by an episode metric "
+                             f"({', '.join(EPISODE_KEYS)})")
+        if term is None:
+            terms.pop(name, None)
+        else:
+            terms[name] = term
+    return terms
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Reset events: ``event(env, env_mask, **params)``
+def reset_obstacles(env, env_mask: torch.Tensor) -> None:
+    """Lay out the obstacles of the envs in ``env_mask`` anew (``EnvCfg.obstacles``): ``env.obstacle_density`` of
+    the slots active at random, centers uniform in ``x_range`` x ``y_range`` from the spawn point (off the
+    ``clear_radius`` circle), sizes and yaw uniform, standing on the ground; the rest parked underground; with
+    ``speed`` > 0 a random velocity per obstacle."""
+    k = env.sim.num_obstacles
+    if k == 0:
+        return
+    from .sim import PARK_Z
+
+    oc, n, dev, g, u, mask = env.cfg.obstacles, env.num_envs, env.device, env.gen, env.uniform, env_mask
+    n_active = round(env.obstacle_density * k)
+    rank = torch.argsort(torch.rand(n, k, device=dev, generator=g), dim=1).argsort(dim=1)
+    active = rank < n_active
+    dx, dy = u(oc.x_range, n, k), u(oc.y_range, n, k)
+    # clear_radius: a center inside the circle around the spawn point moves along +x onto the circle.
+    r2 = oc.clear_radius**2
+    dx = torch.where(dx * dx + dy * dy < r2, torch.sqrt((r2 - dy * dy).clamp(min=0.0)), dx)
+    x = env.origin[:, None, 0] + dx
+    y = env.origin[:, None, 1] + dy
+    thick = u(oc.thickness, n, k)
+    height = u(oc.height, n, k)
+    is_pole = torch.arange(k, device=dev)[None, :] < round(oc.pole_fraction * k)
+    length = torch.where(is_pole, thick, u(oc.wall_length, n, k))
+    yaw = torch.where(is_pole, torch.zeros_like(thick), u((-oc.yaw_range, oc.yaw_range), n, k))
+    ground = env.terrain.height_at(torch.stack([x, y], -1).view(-1, 2)).view(n, k)
+    z = torch.where(active, ground + 0.5 * height, torch.full_like(height, PARK_Z))
+    half = torch.stack([0.5 * thick, 0.5 * length, 0.5 * height], dim=-1)
+    xform = torch.cat([torch.stack([x, y, z], -1), yaw_quat(yaw.view(-1)).view(n, k, 4)], dim=-1)
+    env.sim.set_obstacles(mask, xform, half)
+    env.obstacle_active = torch.where(mask[:, None], active, env.obstacle_active)
+    if oc.speed[1] > 0.0:
+        speed = u(oc.speed, n, 1)
+        heading = u((-math.pi, math.pi), n, k)
+        vel = torch.stack([torch.cos(heading), torch.sin(heading)], -1) * speed[..., None]
+        env.obstacle_vel = torch.where(mask[:, None, None], vel, env.obstacle_vel)
+    env.shapes_changed = True  # the env notifies the solver once after the events, unless an event did
+
+
+def randomize_physics(env, env_mask: torch.Tensor) -> None:
+    """Domain randomization (``EnvCfg.domain_rand``; nothing when it is disabled): draw PD gains, motor friction
+    and strength, robot friction, sensor latency and, at most once per ``inertial_interval`` control steps, link
+    masses and inertias for the envs in ``env_mask``, and write them into the model (one solver notification)."""
+    dr, n, r, u, mask = env.cfg.domain_rand, env.num_envs, env.robot, env.uniform, env_mask
+    if not dr.enabled:
+        return
+
+    b = env.sim.bodies_per_world
+    sel = lambda new, old: torch.where(mask.view(-1, *([1] * (new.dim() - 1))), new, old)
+    env.kp = sel(u(dr.kp, n), env.kp)
+    env.kd = sel(u(dr.kd, n), env.kd)
+    env.motor_friction = sel(u(dr.motor_friction, n), env.motor_friction)
+    env.motor_strength = sel(u(dr.motor_strength, n), env.motor_strength)
+    env.friction = sel(u(dr.friction, n), env.friction)
+    # Mass and inertia: at most one redraw per inertial_interval steps (the solver's set_const is costly).
+    step = env.common_step_counter
+    last = env.last_inertial_step
+    redraw = dr.inertial_interval <= 1 or last is None or step - last >= dr.inertial_interval
+    if redraw:
+        env.last_inertial_step = step
+        env.mass_scale = sel(u(dr.mass_scale, n, b), env.mass_scale)
+        env.inertia_scale = sel(u(dr.inertia_scale, n, b), env.inertia_scale)
+    steps = torch.round(u(dr.latency, n) / env.control_dt).long().clamp(0, env.max_delay)
+    env.delay = sel(steps, env.delay)
+    j = env.num_actions
+    s = env.motor_strength[:, None].expand(n, j)
+    env.sim.set_physics_params(
+        mask,
+        kp=env.kp[:, None] * s,
+        kd=env.kd[:, None] * s + env.motor_friction[:, None],
+        effort=r.effort_limit * s,
+        mass_scale=env.mass_scale,
+        inertia_scale=env.inertia_scale,
+        friction=env.friction,
+        inertial=redraw,
+    )
+    env.shapes_changed = False  # set_physics_params notified the solver of shape changes too
+
+
+def default_events() -> dict:
+    """The default reset events, in order: ``obstacles`` (:func:`reset_obstacles`), ``domain_rand``
+    (:func:`randomize_physics`). Their settings are ``EnvCfg.obstacles`` and ``EnvCfg.domain_rand``."""
+    from .config import EventTerm
+
+    return {"obstacles": EventTerm(func=reset_obstacles), "domain_rand": EventTerm(func=randomize_physics)}
+
+
+def event_terms(extra: dict) -> dict:
+    """The default events with the task's ``extra`` applied by name: a new name runs after the defaults, a known
+    one is replaced in its place, None removes it."""
+    terms = default_events()
+    for name, term in extra.items():
+        if term is None:
+            terms.pop(name, None)
+        else:
+            terms[name] = term
+    return terms

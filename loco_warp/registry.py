@@ -1,9 +1,10 @@
 """Task registry. A task is registered by its own package under ``tasks/``; the library never imports one.
 
-    register_task("thin_obstacle", make_env_cfg=make_env_cfg, make_train_cfg=make_train_cfg)
+    register_task("thin_obstacle", make_env_cfg=make_env_cfg)  # make_train_cfg: TrainCfg by default
 
 ``make_env_cfg(play: bool) -> EnvCfg`` and ``make_train_cfg() -> TrainCfg`` are factories, so every call
-returns fresh, independently editable configs.
+returns fresh, independently editable configs. ``play=True`` is what play, snapshot, evaluate and export build;
+training builds ``play=False``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ class TaskSpec:
     make_env_cfg: Callable[..., object]
     """``make_env_cfg(play: bool = False) -> EnvCfg``."""
     make_train_cfg: Callable[[], object]
-    """``make_train_cfg() -> TrainCfg``."""
+    """``make_train_cfg() -> TrainCfg`` (``TrainCfg`` itself unless the task gave one)."""
     description: str = ""
     """One line shown by ``--help`` and in errors."""
 
@@ -28,10 +29,15 @@ class TaskSpec:
 _TASKS: dict[str, TaskSpec] = {}
 
 
-def register_task(name: str, *, make_env_cfg, make_train_cfg, description: str = "") -> None:
-    """Register a task; a name can only be registered once."""
+def register_task(name: str, *, make_env_cfg, make_train_cfg=None, description: str = "") -> None:
+    """Register a task; a name can only be registered once. Without ``make_train_cfg`` the task trains with the
+    default ``TrainCfg()``."""
     if name in _TASKS:
         raise ValueError(f"task '{name}' is already registered")
+    if make_train_cfg is None:
+        from .train_cfg import TrainCfg
+
+        make_train_cfg = TrainCfg
     _TASKS[name] = TaskSpec(name, make_env_cfg, make_train_cfg, description)
 
 

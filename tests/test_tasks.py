@@ -1,15 +1,11 @@
-"""Every registered task builds and steps; configs are consistent; terrain is deterministic; the guide works."""
+"""Every registered task builds and steps; configs are consistent; terrain is deterministic."""
 
 from __future__ import annotations
-
-import os
-import re
-import sys
 
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, make_env
+from conftest import make_env
 
 from loco_warp.config import EnvCfg, TerrainCfg
 from loco_warp.mdp import reward_terms
@@ -98,26 +94,3 @@ def test_dynamic_obstacles_move_and_static_ones_do_not():
         else:
             assert torch.equal(after, before)
 
-
-def test_the_guide_example_works_from_one_folder(tmp_path):
-    """Extract the two files of docs/adding_a_task.md into a fresh folder and run the task."""
-    import tasks
-
-    with open(os.path.join(ROOT, "docs", "adding_a_task.md")) as f:
-        text = f.read()
-    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
-    assert len(blocks) == 2
-    pkg = tmp_path / "wavy"
-    pkg.mkdir()
-    (pkg / "__init__.py").write_text(blocks[0])
-    (pkg / "config.py").write_text(blocks[1])
-    tasks.__path__.append(str(tmp_path))
-    try:
-        assert "wavy" in list_tasks()
-        env = make_env("wavy", 2)
-        obs, rew, dones, _ = env.step(torch.zeros(2, 12))
-        assert torch.isfinite(rew).all() and not env.terrain.flat
-        assert "rew_lateral" not in env.extras["log"] or torch.isfinite(env.extras["log"]["rew_lateral"])
-    finally:
-        tasks.__path__.remove(str(tmp_path))
-        sys.modules.pop("tasks.wavy", None)

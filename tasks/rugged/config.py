@@ -2,7 +2,6 @@
 
 from loco_warp.config import EnvCfg, TerrainCfg
 from loco_warp.terrain import rugged_blocks
-from loco_warp.train_cfg import TrainCfg
 
 
 def make_terrain_cfg() -> TerrainCfg:
@@ -16,7 +15,3 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
     if play:  # evaluate on every difficulty, without promotion/demotion
         cfg.terrain.curriculum = False
     return cfg
-
-
-def make_train_cfg() -> TrainCfg:
-    return TrainCfg()

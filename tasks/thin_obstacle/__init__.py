@@ -2,11 +2,10 @@
 
 from loco_warp import register_task
 
-from .config import make_env_cfg, make_train_cfg
+from .config import make_env_cfg
 
 register_task(
     "thin_obstacle",
     make_env_cfg=make_env_cfg,
-    make_train_cfg=make_train_cfg,
     description="thin walls/poles ahead on flat ground, density curriculum",
 )

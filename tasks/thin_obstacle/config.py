@@ -1,7 +1,6 @@
 """Config factories of the thin_obstacle task."""
 
 from loco_warp.config import EnvCfg, ObstacleCfg
-from loco_warp.train_cfg import TrainCfg
 
 
 def make_env_cfg(play: bool = False) -> EnvCfg:
@@ -22,7 +21,3 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
     if play:
         cfg.obstacles.density = (1.0, 1.0)  # evaluate at the full target density
     return cfg
-
-
-def make_train_cfg() -> TrainCfg:
-    return TrainCfg()

@@ -1,6 +1,5 @@
 """Config factories of thin_obstacle_rugged: the obstacles of thin_obstacle on the ground of rugged."""
 
-from loco_warp.train_cfg import TrainCfg
 from tasks.rugged.config import make_terrain_cfg
 from tasks.thin_obstacle.config import make_env_cfg as make_thin_obstacle_cfg
 
@@ -12,7 +11,3 @@ def make_env_cfg(play: bool = False):
     if play:
         cfg.terrain.curriculum = False
     return cfg
-
-
-def make_train_cfg() -> TrainCfg:
-    return TrainCfg()
