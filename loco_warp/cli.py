@@ -11,6 +11,7 @@ import dataclasses
 import glob
 import json
 import os
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -68,6 +69,12 @@ class _Parser(argparse.ArgumentParser):
         print(f"error: {message}", file=sys.stderr)
         sys.exit(2)
 
+    def parse_known_args(self, args=None, namespace=None):
+        ns, rest = super().parse_known_args(args, namespace)
+        if hasattr(ns, "verbose"):
+            configure_warp_logging(ns.verbose)  # before anything initialises Warp
+        return ns, rest
+
 
 def make_parser(description: str) -> argparse.ArgumentParser:
     p = _Parser(description=description)
@@ -80,7 +87,90 @@ def make_parser(description: str) -> argparse.ArgumentParser:
         help="override any config field, e.g. env.obstacles.num_obstacles=16 train.ppo.learning_rate=1e-4 "
              "(repeatable: every --set adds to the list)",
     )
+    p.add_argument("--verbose", action="store_true",
+                   help="print Warp's start-up banner and one line per kernel module it compiles or loads")
     return p
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Warp's console output
+_MODULE_LOAD = re.compile(r"\s*Module .* load on device .* took ([0-9.]+) ms\s*\((compiled|cached)\)")
+
+
+class WarpLog:
+    """A Warp logger (``wp.set_logger``) that counts the kernel modules Warp compiles or loads from its cache and
+    passes Warp's info/debug lines on only when ``verbose``; warnings and errors always pass.
+
+    Counts come from the line Warp logs per module load (``Module <name> ... took <ms> ms (compiled|cached)``).
+    ``compiled``, ``cached``: modules so far; ``compile_ms``: time spent loading the compiled ones [ms].
+    """
+
+    def __init__(self, inner, verbose: bool):
+        self.inner, self.verbose = inner, verbose
+        self.compiled = self.cached = 0
+        self.compile_ms = 0.0
+        self._announced = False
+
+    def debug(self, message: str) -> None:
+        if self.verbose:
+            self.inner.debug(message)
+
+    def info(self, message: str) -> None:
+        m = _MODULE_LOAD.match(message)
+        if m:
+            if m.group(2) == "compiled":
+                self.compiled += 1
+                self.compile_ms += float(m.group(1))
+                if not self._announced and not self.verbose:
+                    self._announced = True
+                    print("compiling Warp kernels (first use of this code on this machine; later runs load them "
+                          "from the kernel cache)...", flush=True)
+            else:
+                self.cached += 1
+        if self.verbose:
+            self.inner.info(message)
+
+    def warning(self, message: str, category=None, stacklevel: int = 1) -> None:
+        self.inner.warning(message, category, stacklevel=stacklevel + 1)
+
+    def error(self, message: str) -> None:
+        self.inner.error(message)
+
+
+_WARP_LOG: WarpLog | None = None
+
+
+def configure_warp_logging(verbose: bool = False) -> WarpLog | None:
+    """Quiet Warp's console (no banner, no per-module load lines) unless ``verbose``, and count the modules it
+    compiles (:class:`WarpLog`). Call before Warp initialises; calling again only changes ``verbose``. Returns the
+    logger, or None for a Warp without ``wp.set_logger`` (there only ``wp.config.quiet`` is set)."""
+    global _WARP_LOG
+    import warp as wp
+
+    if _WARP_LOG is not None:
+        _WARP_LOG.verbose = verbose
+        return _WARP_LOG
+    if not hasattr(wp, "set_logger"):  # older Warp: one switch, nothing to count
+        wp.config.quiet = not verbose
+        return None
+    wp.config.log_level = min(wp.config.log_level, wp.LOG_INFO)  # module-load lines are info-level
+    _WARP_LOG = WarpLog(wp.get_logger(), verbose)
+    wp.set_logger(_WARP_LOG)
+    return _WARP_LOG
+
+
+def warp_compile_report(since: tuple[int, float] = (0, 0.0)) -> str | None:
+    """"compiled N Warp modules in X s" for the modules compiled after ``since`` (a :func:`warp_compile_count`),
+    or None when none was (all came from the cache) or Warp's logging is not configured."""
+    if _WARP_LOG is None or _WARP_LOG.compiled <= since[0]:
+        return None
+    n, ms = _WARP_LOG.compiled - since[0], _WARP_LOG.compile_ms - since[1]
+    return f"compiled {n} Warp module{'s' if n != 1 else ''} in {ms / 1000:.1f} s (cached for later runs)"
+
+
+def warp_compile_count() -> tuple[int, float]:
+    """(modules compiled so far, their load time [ms]), the ``since`` of :func:`warp_compile_report`."""
+    return (0, 0.0) if _WARP_LOG is None else (_WARP_LOG.compiled, _WARP_LOG.compile_ms)
 
 
 def get_task_or_fail(name: str):
@@ -150,16 +240,6 @@ def _iteration(path: str) -> int:
     from .checkpoints import checkpoint_iteration
 
     return checkpoint_iteration(path)
-
-
-def latest_checkpoint(log_root: str, task: str) -> str:
-    """Newest ``model_<it>.pt`` of the newest run of ``task`` under ``log_root``."""
-    runs = sorted(d for d in glob.glob(os.path.join(log_root, task, "*")) if os.path.isdir(d))
-    for run in reversed(runs):
-        ckpts = glob.glob(os.path.join(run, "model_*.pt"))
-        if ckpts:
-            return max(ckpts, key=_iteration)
-    raise UserError(f"no checkpoint found under {os.path.join(log_root, task)}; train first or pass --checkpoint")
 
 
 def resolve_checkpoint(path: str) -> str:

@@ -32,8 +32,8 @@ class SimCfg:
     """Capture the substep loop in a Warp graph (CUDA graph on GPU, Warp CPU graph on CPU)."""
     graph_notify: bool = True
     """Replay the solver's model-change notifications (the resets' domain randomization) from captured graphs
-    instead of launching their ~540 kernels (a set_const over all worlds) one by one from Python. Measured on
-    the CPU, 8 envs: 17.5 ms eager, 1.3 ms replayed, identical constants. Needs ``use_graph``."""
+    instead of launching their kernels (a set_const over all worlds) one by one from Python; same constants,
+    less launch overhead (docs/design.md#captured-model-change-notifications). Needs ``use_graph``."""
 
 
 @dataclass(kw_only=True)
@@ -81,11 +81,10 @@ class DomainRandCfg:
     """Sensor latency of proprioception and depth, quantized to whole control steps [s]."""
     inertial_interval: int = 1
     """Fewest control steps between two redraws of link mass and inertia [steps]; 1 (default) = at every reset.
-    Changing them makes the solver recompute its mass-dependent constants for every world (MuJoCo's set_const,
-    about as costly as a physics step on the CPU), so with K > 1 at most one step in K redraws them, for the
-    envs that reset on it, and envs that reset on other steps keep the draw of their previous episode (every
-    episode still runs with fixed, randomly drawn values). A speed lever, not the default: one CPU run with
-    K = 24 learned worse (README)."""
+    Changing them makes the solver recompute its mass-dependent constants for every world (MuJoCo's set_const),
+    so with K > 1 at most one step in K redraws them, for the envs that reset on it, and envs that reset on
+    other steps keep the draw of their previous episode (every episode still runs with fixed, randomly drawn
+    values). A speed lever, not the default (docs/design.md#mass-and-inertia-redraws)."""
 
 
 @dataclass(kw_only=True)
@@ -119,17 +118,13 @@ class ObstacleCfg:
     center inside the circle is moved along +x onto it. Moving obstacles may enter it later."""
     contact_timeconst: float = 0.01
     """MuJoCo solref time constant of robot-obstacle contacts [s]; must be >= 2 * sim.dt (MuJoCo's floor).
-    Measured (A1 driven into a 3 cm wall, base velocity re-set every control step, 5 ms x 4 substeps): MuJoCo's
-    default 0.02 lets shapes sink 2.0-2.4 cm in at 2 m/s (~500 N) and pass through at 4 m/s (12 cm beyond the
-    far face); 0.01 (= 2 * dt, the stiffest MuJoCo allows) keeps it to 0.3-0.5 cm at 2 m/s, 0.6 cm at 4 m/s,
-    0.9 cm at 6 m/s, nothing through, at no cost in speed. (dt/2 with 8 substeps costs 2x and is worse, shapes
-    pass through even at 2 m/s: contact softness, not tunnelling, is the cause; 5 cm walls still take 4 cm of
-    penetration at 4 m/s.) tests/test_physics.py asserts it."""
+    0.01 = 2 * dt, the stiffest MuJoCo allows: thin obstacles stay solid where MuJoCo's default 0.02 lets the
+    robot pass through (docs/design.md#obstacle-contacts; tests/test_physics.py asserts it)."""
     contact_dampratio: float = 1.0
     """MuJoCo solref damping ratio of robot-obstacle contacts."""
     contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
     """MuJoCo solimp (dmin, dmax, width [m], midpoint, power) of robot-obstacle contacts (MuJoCo's default;
-    a stiffer (0.95, 0.99, ...) measured no better)."""
+    docs/design.md#obstacle-contacts)."""
 
 
 @dataclass(kw_only=True)

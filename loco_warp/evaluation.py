@@ -99,6 +99,10 @@ class EpisodeRecorder:
         self.count += take.long()
         self.complete = bool((self.count >= self.quota).all())
 
+    def episodes_done(self) -> int:
+        """Episodes counted so far (a host sync)."""
+        return int(self.count.sum())
+
     def result(self) -> dict[str, np.ndarray]:
         """Per-episode arrays, env-major (env 0's episodes in order, then env 1's, ...), plus ``env`` and
         ``index`` (the episode's number within its env, from 0)."""
@@ -124,10 +128,14 @@ class StochasticPolicy:
         self.policy.reset(dones)
 
 
-def run_episodes(env, policy: Callable, episodes: int) -> dict[str, np.ndarray]:
+def run_episodes(env, policy: Callable, episodes: int, progress: Callable[[int, int, int], None] | None = None,
+                 progress_every: int = 100) -> dict[str, np.ndarray]:
     """Roll ``policy`` (obs -> actions; its ``reset(dones)`` is called after every step) in a freshly built
     ``env`` until exactly ``episodes`` episodes ended (see the module docstring). Returns the per-episode arrays of
-    :meth:`EpisodeRecorder.result`: the env's ``extras["episodes"]`` values plus ``time_out``."""
+    :meth:`EpisodeRecorder.result`: the env's ``extras["episodes"]`` values plus ``time_out``.
+
+    ``progress(episodes_done, episodes, steps)``, if given, is called every ``progress_every`` env steps (one host
+    sync each) and once at the end."""
     if bool((env.episode_length_buf != 0).any()):
         raise ValueError("run_episodes needs an env whose episodes all just started (a freshly built env)")
     rec = EpisodeRecorder(episode_quotas(episodes, env.num_envs), env.device)
@@ -144,6 +152,8 @@ def run_episodes(env, policy: Callable, episodes: int) -> dict[str, np.ndarray]:
             ep = extras.get("episodes")
             if ep is not None:
                 rec.add({**ep, "time_out": extras["time_outs"]})
+            if progress is not None and (rec.complete or steps % progress_every == 0):
+                progress(rec.episodes_done(), episodes, steps)
     return rec.result()
 
 
@@ -240,11 +250,13 @@ def write_json(path: str, data: dict) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Learning curves (tensorboard logs written by rsl-rl's logger: "Episode/<key>" of extras["log"] per iteration)
+# Learning curves (tensorboard logs written by rsl-rl's logger: "Episode/<key>" of extras["log"] per iteration;
+# the episode length is rsl-rl's own, over its last 100 finished episodes: the env's logged length also counts the
+# random start offsets of the first episodes)
 CURVES = {
     "Episode/return": "mean episode return",
     "Episode/distance": "mean distance [m]",
-    "Episode/length": "mean episode length [steps]",
+    "Training/mean_episode_length": "mean episode length [steps]",
     "Episode/term_fall": "fall rate",
 }
 """Tensorboard tag -> panel title of the learning-curve figures."""

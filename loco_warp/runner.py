@@ -15,6 +15,8 @@ from .cli import (
     get_task_or_fail,
     load_checkpoint,
     run_config_of,
+    warp_compile_count,
+    warp_compile_report,
 )
 from .config import to_dict
 
@@ -58,10 +60,15 @@ def make_env(env_cfg):
         robot = robots.get_robot(env_cfg.robot)
     except KeyError as e:
         raise UserError(e.args[0]) from None
+    before = warp_compile_count()
     try:
-        return LocoEnv(env_cfg, robot)
+        env = LocoEnv(env_cfg, robot)
     except ValueError as e:
         raise UserError(str(e)) from None
+    report = warp_compile_report(before)  # None when every Warp module came from the kernel cache
+    if report:
+        print(report, flush=True)
+    return env
 
 
 def configure_torch() -> None:

@@ -139,7 +139,7 @@ class Simulation:
                              f"(MuJoCo clamps it there), got {oc.contact_timeconst:g}")
         # Robot-obstacle contacts take the obstacle's solref/solimp: SolverMuJoCo maps ke/kd to solref
         # exactly (timeconst = 2/kd, dampratio = kd/2/sqrt(ke)), and a dominant solmix makes MuJoCo use the
-        # obstacle's values instead of averaging them with the robot geom's (friction stays max(), as before).
+        # obstacle's values instead of averaging them with the robot geom's (friction stays max()).
         tc, zeta = oc.contact_timeconst, oc.contact_dampratio
         obstacle_cfg = newton.ModelBuilder.ShapeConfig(mu=ground_mu, ke=1.0 / (tc * zeta) ** 2, kd=2.0 / tc)
         obstacle_attrs = {"mujoco:geom_solimp": tuple(oc.contact_solimp), "mujoco:geom_solmix": OBSTACLE_SOLMIX}

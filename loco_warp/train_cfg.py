@@ -35,13 +35,13 @@ class PPOCfg:
     """Gradient-norm clip."""
     schedule: str = "adaptive"
     """Learning-rate schedule: "adaptive" (KL-based, rsl-rl's: x1.5 / 1.5 per mini-batch to hold desired_kl) or
-    "fixed". Adaptive because the mini-batches are 12x the paper's: a fixed 2e-4 would take 12x fewer steps."""
+    "fixed". Adaptive because the mini-batches are larger than the paper's (docs/design.md#ppo-learning-rate)."""
     desired_kl: float = 0.02
-    """Target KL of the adaptive schedule (rsl-rl's 0.01 moves the policy half as far per iteration; measured on
-    the CPU with the noise ceiling below, 256 envs x 250 iterations, two seeds: README, fourth session)."""
+    """Target KL of the adaptive schedule; twice rsl-rl's 0.01, which moves the policy half as far per iteration
+    (docs/design.md#ppo-learning-rate)."""
     max_learning_rate: float = 1e-3
-    """Ceiling of the adaptive schedule (rsl-rl's own is 1e-2). An H100 Mamba run reached 1e-2 by iteration 2; by
-    iteration 5 its ReLU heads were dead and the policy output a constant action (see LocoPPO)."""
+    """Ceiling of the adaptive schedule (rsl-rl's own is 1e-2, at which the policy heads died;
+    docs/design.md#ppo-learning-rate)."""
     min_learning_rate: float = 1e-5
     """Floor of the adaptive schedule (rsl-rl's)."""
     use_clipped_value_loss: bool = True
@@ -54,8 +54,8 @@ class PPOCfg:
     trajectory pieces padded to the rollout length. Same samples and gradients, less work."""
     noise_std_final: float = 0.2
     """Ceiling of the action noise's std (pre-tanh) after ``noise_std_iterations`` updates, lowered log-linearly
-    from ``TrainCfg.init_noise_std``; the learned std may go lower. 0 = off (the std is only learned, and in
-    every run it stayed at its initial value while the mean action stood)."""
+    from ``TrainCfg.init_noise_std``; the learned std may go lower. 0 = off (the std is only learned; on its own
+    it does not shrink: docs/design.md#action-noise-ceiling)."""
     noise_std_iterations: int = 250
     """Updates over which the noise ceiling falls to ``noise_std_final``."""
 
@@ -90,9 +90,7 @@ class TrainCfg:
     torch_memory_fraction: float = 1.0
     """Share of the GPU's memory PyTorch may keep (``torch.cuda.set_per_process_memory_fraction``), in (0, 1];
     1.0 = no cap. A cap leaves room for the temporaries Warp's captured simulation graphs allocate at every
-    launch. Measured on an 80 GB H100, rugged task, 4096 envs, Mamba, 24576-sample mini-batches: uncapped or
-    0.9, the first graph launch after the PPO update runs out of memory; 0.75 trains, but the update takes
-    ~2x longer (the allocator frees and re-allocates under the cap). 12288-sample mini-batches need no cap."""
+    launch, at a cost in update speed (docs/design.md#gpu-memory-cap)."""
     ppo: PPOCfg = field(default_factory=PPOCfg)
     """PPO hyper-parameters."""
 

@@ -1,7 +1,7 @@
 """Validation of the resolved configs, before anything is built: types, finite numbers, ranges, choices.
 
 :func:`validate_configs` runs at the end of :func:`loco_warp.runner.build_configs`, after the task factories and
-every ``--set`` override, so a bad value fails in well under a second with a one-line
+every ``--set`` override, so a bad value fails at once with a one-line
 :class:`loco_warp.cli.UserError` that names the field as ``--set`` spells it and the value.
 
 The dataclass tree is walked generically: every field's value must match its annotation

@@ -118,7 +118,12 @@ def main() -> None:
                       f"'{env_cfg.reward_preset}' (--set env.reward_preset={train_preset} to use the training one)",
                       file=sys.stderr)
             t0 = time.time()
-            per_episode = run_episodes(env, policy, args.episodes)
+            label = f"{spec.name} | {train_cfg.policy} | {os.path.basename(path)}"
+
+            def progress(done, wanted, steps, label=label, t0=t0):
+                print(f"  {label}: {done}/{wanted} episodes, {steps} steps, {time.time() - t0:.0f} s", flush=True)
+
+            per_episode = run_episodes(env, policy, args.episodes, progress=progress)
             seconds = time.time() - t0
             run = os.path.basename(os.path.dirname(os.path.abspath(path)))
             runs.append({

@@ -137,6 +137,16 @@ def test_run_episodes_reports_whole_episodes_exactly_once():
     assert env.steps == max(sum(env.ended[(i, k)] for k in range(quota[i])) for i in range(4))
 
 
+def test_run_episodes_reports_progress_every_n_steps_and_at_the_end():
+    env, calls = _FakeEnv(4, seed=3), []
+    run_episodes(env, _Policy(), 10, progress=lambda done, wanted, steps: calls.append((done, wanted, steps)),
+                 progress_every=5)
+    assert [c[2] for c in calls] == [*range(5, env.steps, 5), env.steps]  # every 5 steps, and once at the end
+    assert calls[-1] == (10, 10, env.steps)
+    assert all(wanted == 10 for _, wanted, _ in calls)
+    assert [c[0] for c in calls] == sorted(c[0] for c in calls)
+
+
 def test_run_episodes_needs_fresh_episodes():
     env = _FakeEnv(2)
     env.step(None)

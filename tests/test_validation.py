@@ -189,6 +189,36 @@ def test_repeated_set_flags_accumulate():
     assert train_cfg.ppo.max_learning_rate == 5e-4
 
 
+def test_warp_log_counts_compiled_modules_and_is_quiet_unless_verbose(capsys):
+    from loco_warp.cli import WarpLog
+
+    class Inner:
+        def __init__(self):
+            self.lines = []
+
+        def debug(self, m):
+            self.lines.append(m)
+
+        info = error = debug
+
+        def warning(self, m, category=None, stacklevel=1):
+            self.lines.append(m)
+
+    inner = Inner()
+    log = WarpLog(inner, verbose=False)
+    log.info("Warp 1.20.1 initialized:")
+    log.info("Module a 1234567 load on device 'cpu' took 1500.00 ms  (compiled)")
+    log.info("Module b load on device 'cuda:0' took 2.50 ms  (cached)")
+    log.info("Module c 7654321 load on device 'cpu' took 500.00 ms  (compiled)")
+    log.warning("careful")
+    assert (log.compiled, log.cached, log.compile_ms) == (2, 1, 2000.0)
+    assert inner.lines == ["careful"]  # info lines are swallowed, warnings pass
+    assert capsys.readouterr().out.count("compiling Warp kernels") == 1  # one notice, at the first compile
+    log.verbose = True
+    log.info("Module d load on device 'cpu' took 1.00 ms (cached)")
+    assert inner.lines[-1].startswith("Module d") and log.cached == 2
+
+
 def test_learning_rate_must_lie_within_its_bounds():
     assert "train.ppo.learning_rate" in fails("train.ppo.learning_rate=5e-3")  # above the 1e-3 ceiling
     configs("train.ppo.learning_rate=5e-3", "train.ppo.max_learning_rate=1e-2")

@@ -65,7 +65,7 @@ class DepthTokenizer(nn.Module):
         self.num_tokens = num_tokens
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
-        if depth.device.type == "cpu":  # oneDNN's channels-last convolutions (2 cores, 384 images: 220 -> 157 ms)
+        if depth.device.type == "cpu":  # oneDNN is faster channels-last (docs/design.md#cpu-only-choices)
             depth = depth.contiguous(memory_format=torch.channels_last)
         x = self.patch(self.stem(depth))  # [B, d, gh, gw]
         return x.flatten(2).transpose(1, 2)  # [B, T_v, d]
@@ -121,8 +121,7 @@ class TokenModel(nn.Module):
             raise ValueError(f"unknown backbone '{backbone}'")
         if activation not in ACTIVATIONS:
             raise ValueError(f"unknown activation '{activation}'; available: {', '.join(ACTIVATIONS)}")
-        # ELU (rsl-rl's default) because ReLU heads died: on an H100 run at the adaptive schedule's 1e-2 cap,
-        # 0 of 256 units of the policy head's second layer fired on any state, so the action was a constant.
+        # ELU (rsl-rl's default): ReLU heads can die and leave a constant action (docs/design.md#elu-mlps).
         act = ACTIVATIONS[activation]
         self.proprio_key, self.depth_key = select_groups(obs, obs_groups[obs_set], use_proprio, use_depth)
         self.backbone_type = backbone
@@ -267,7 +266,7 @@ class TokenModel(nn.Module):
                 keep = torch.ones(b, t, self.seq_len, device=seq.device)
                 keep[:, :, 0] = (~obs[EPISODE_START].bool()).t()
                 keep = keep.view(b, t * self.seq_len)
-            # Layer checkpointing is for GPU memory; on the CPU it would only add ~20% recompute.
+            # Layer checkpointing is for GPU memory; on the CPU it would only add recompute.
             out, _ = self.backbone(seq, hidden_state, checkpoint_layers=self.checkpoint_layers and seq.is_cuda,
                                    keep=keep)
             out = out.view(b, t, self.seq_len, self.d_model).transpose(0, 1).reshape(t * b, self.seq_len, -1)

@@ -26,9 +26,9 @@ class TanhGaussianDistribution(GaussianDistribution):
     (mean, std of u). ``entropy`` reports the entropy of u (the squashed entropy has no closed form).
 
     Bounded on purpose: a pre-tanh mean far in the saturated region makes every sample read a = +-1.0 in float32,
-    whose atanh is then the clamp value, not the sample; PPO's ratio exp(log p_new - log p_old) at such actions
-    reached inf and turned a CPU training run's parameters into NaN after 73 iterations. The soft mean bound and
-    the sample clip keep every stored action invertible.
+    whose atanh is then the clamp value, not the sample, and PPO's ratio exp(log p_new - log p_old) at such
+    actions can overflow. The soft mean bound and the sample clip keep every stored action invertible
+    (docs/design.md#bounded-tanh-gaussian).
     """
 
     def update(self, mlp_output: torch.Tensor) -> None:
