@@ -318,7 +318,7 @@ class LocoEnv(VecEnv):
         log["return"] = mean(self.episode_return)
         log["distance"] = mean(self.progress)
         log["collisions"] = mean(self.collisions)
-        log["length"] = mean(self.episode_length_buf.float())
+        log["length_incl_random_start"] = mean(self.episode_length_buf.float())  # rsl-rl logs the true length
         for name, s in self.episode_sums.items():
             log[f"rew_{name}"] = mean(s)
         for name, ended in {"fall": self.term_fall, "stuck": self.term_stuck, **self.term_dones}.items():

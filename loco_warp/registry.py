@@ -23,7 +23,7 @@ class TaskSpec:
     make_train_cfg: Callable[[], object]
     """``make_train_cfg() -> TrainCfg`` (``TrainCfg`` itself unless the task gave one)."""
     description: str = ""
-    """One line shown by ``--help`` and in errors."""
+    """One line, listed with the registered tasks in the unknown-task error."""
 
 
 _TASKS: dict[str, TaskSpec] = {}
@@ -57,5 +57,6 @@ def get_task(name: str) -> TaskSpec:
     """Spec of task ``name``; ``KeyError`` with the list of registered tasks otherwise."""
     _discover()
     if name not in _TASKS:
-        raise KeyError(f"unknown task '{name}'; registered tasks: {', '.join(sorted(_TASKS))}")
+        listed = ", ".join(f"{n} ({t.description})" if t.description else n for n, t in sorted(_TASKS.items()))
+        raise KeyError(f"unknown task '{name}'; registered tasks: {listed}")
     return _TASKS[name]
