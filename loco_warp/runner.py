@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
+import signal
+import sys
+import threading
 import time
 
 from .cli import (
@@ -115,6 +120,24 @@ def is_out_of_memory(e: BaseException) -> bool:
 _LOCO_RUNNER = None
 
 
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C (SIGINT) stopped :meth:`LocoRunner.learn`; the message is one line saying where (``checkpoint``:
+    the final checkpoint written, or None). A KeyboardInterrupt, so callers that do not know it treat it as one;
+    scripts/train.py prints it and exits with code 130."""
+
+    def __init__(self, message: str, checkpoint: str | None = None):
+        super().__init__(message)
+        self.checkpoint = checkpoint
+
+
+class _StopAfterIteration(BaseException):
+    """Raised by the interrupt check after the iteration that saw Ctrl-C, once its checkpoint is written."""
+
+    def __init__(self, iteration: int, checkpoint: str | None):
+        super().__init__(iteration, checkpoint)
+        self.iteration, self.checkpoint = iteration, checkpoint
+
+
 BLIND_SPREAD = 1e-4
 """Action spread below which the policy counts as blind (its mean action the same for every state)."""
 
@@ -163,8 +186,11 @@ def loco_runner_class():
     class LocoRunner(OnPolicyRunner):
         """rsl-rl's ``OnPolicyRunner`` made crash-safe (docs/reliability.md): checkpoints are written atomically,
         the newest ``keep_checkpoints`` of the run are kept (0: all), and they carry the env's curriculum;
-        loading never unpickles code; a non-finite policy or a GPU out-of-memory error stops training with one
-        line (:class:`~loco_warp.cli.TrainingError`) and saves nothing over the last good checkpoint."""
+        loading never unpickles code; a non-finite policy, a GPU out-of-memory error or a checkpoint that cannot
+        be written (disk full) stops training with one line (:class:`~loco_warp.cli.TrainingError`) and saves
+        nothing over the last good checkpoint. Ctrl-C (SIGINT) finishes the iteration in progress, writes a
+        final checkpoint of it and stops (:class:`TrainingInterrupted`); a second Ctrl-C abandons the iteration
+        and stops at once, without a final checkpoint."""
 
         def __init__(self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu",
                      keep_checkpoints: int = 5):
@@ -172,6 +198,8 @@ def loco_runner_class():
             self.keep_checkpoints = keep_checkpoints
             self.iteration_callbacks.append(LocoRunner._check_policy_finite)
             self.iteration_callbacks.append(LocoRunner._log_rollout_health)
+            self.iteration_callbacks.append(LocoRunner._stop_if_interrupted)
+            self._interrupted = False  # set by the SIGINT handler learn() installs
             self._blind_warned = False
             # Training wall-clock [s] of the runs this one resumed from (a checkpoint's infos["wall_clock_s"]);
             # checkpoints store it plus the time since this run's learn() started.
@@ -185,7 +213,14 @@ def loco_runner_class():
             saved["iter"] = it
             saved["infos"] = {**(infos or {}), "curriculum": curriculum_state(self.env),
                               "wall_clock_s": self.wall_clock_offset + time.time() - self._learn_t0}
-            atomic_save(saved, path, iteration=it)
+            try:
+                atomic_save(saved, path, iteration=it)  # leaves nothing behind when it fails
+            except OSError as e:
+                code = errno.errorcode.get(e.errno, "") if e.errno else ""
+                why = ": ".join(x for x in (code, e.strerror or str(e)) if x)
+                raise TrainingError(f"training stopped in iteration {it}: could not write checkpoint '{path}' "
+                                    f"({why}); the checkpoints written before are intact "
+                                    f"({self._last_checkpoint()})") from None
             prune_checkpoints(os.path.dirname(os.path.abspath(path)), self.keep_checkpoints)
             self.logger.save_model(path, it)  # type: ignore[arg-type]
 
@@ -238,8 +273,22 @@ def loco_runner_class():
         # --- training ----------------------------------------------------------------------------------
         def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
             self._learn_t0 = time.time()
+            self._interrupted = False
             try:
-                super().learn(num_learning_iterations, init_at_random_ep_len=init_at_random_ep_len)
+                with self._sigint_finishes_the_iteration():
+                    super().learn(num_learning_iterations, init_at_random_ep_len=init_at_random_ep_len)
+            except _StopAfterIteration as stop:
+                where = (f"final checkpoint {stop.checkpoint}" if stop.checkpoint
+                         else "no log folder, so no checkpoint was written")
+                raise TrainingInterrupted(f"stopped after iteration {stop.iteration} (SIGINT); {where}",
+                                          stop.checkpoint) from None
+            except KeyboardInterrupt:
+                if not self._interrupted:
+                    raise
+                self.alg.storage.clear()  # the abandoned rollout: a later learn() starts a new one
+                raise TrainingInterrupted(f"second SIGINT: abandoned iteration "
+                                          f"{self._iteration_in_progress()} without a final checkpoint "
+                                          f"({self._last_checkpoint()})") from None
             except Exception as e:
                 if is_out_of_memory(e):
                     raise TrainingError(self._oom_message()) from None
@@ -248,6 +297,42 @@ def loco_runner_class():
                     what = self._non_finite() or "the policy's action std is non-finite (NaN)"
                     raise self._policy_error(self._iteration_in_progress(), what) from None
                 raise
+
+        @contextlib.contextmanager
+        def _sigint_finishes_the_iteration(self):
+            """While training: the first SIGINT only sets a flag (the iteration in progress goes on, and
+            :meth:`_stop_if_interrupted` ends training after it), a second raises KeyboardInterrupt. Only in the
+            main thread (elsewhere Python delivers no signals); the previous handler comes back afterwards."""
+            if threading.current_thread() is not threading.main_thread():
+                yield
+                return
+
+            def handler(signum, frame):
+                if self._interrupted:
+                    raise KeyboardInterrupt
+                self._interrupted = True
+                note = (f"interrupt: finishing iteration {self._iteration_in_progress()}, then writing a final "
+                        f"checkpoint (Ctrl-C again to abandon it)\n")
+                with contextlib.suppress(OSError):  # not print(): the main thread may be inside a print
+                    os.write(sys.stdout.fileno(), note.encode())
+
+            previous = signal.signal(signal.SIGINT, handler)
+            try:
+                yield
+            finally:
+                signal.signal(signal.SIGINT, previous)
+
+        @staticmethod
+        def _stop_if_interrupted(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
+            """Iteration callback (the last one, after the finiteness check): after a SIGINT, write iteration
+            ``it``'s checkpoint (atomically, as every other) and end training."""
+            if not runner._interrupted:
+                return
+            path = None
+            if runner.logger.writer is not None and runner.logger.log_dir:
+                path = os.path.join(runner.logger.log_dir, f"model_{it}.pt")
+                runner.save(path)
+            raise _StopAfterIteration(it, path)
 
         def _iteration_in_progress(self) -> int:
             it = self.current_learning_iteration

@@ -65,6 +65,12 @@ NON_NEGATIVE = Bound(0.0)
 AT_LEAST_ONE = Bound(1)
 UNIT = Bound(0.0, 1.0)
 UNIT_OPEN_LO = Bound(0.0, 1.0, lo_open=True)
+FLOAT32_MAX = 3.4028234663852886e38
+"""Largest float32: every float of the configs ends up in float32 tensors (simulation, PPO), so a larger one is
+refused (``--set train.ppo.clip_param=1e300`` crashed the first update with an overflow error)."""
+NOISE_STD = Bound(1e-3, 10.0)
+"""The actor's action std range (``TanhGaussianDistribution(std_range=(1e-3, 10))`` clamps to it): an initial std
+outside it is clamped anyway, and one that underflows float32 made the noise ceiling divide by zero."""
 
 
 def _policies():
@@ -111,10 +117,10 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
              "learning_rate": POSITIVE, "num_learning_epochs": AT_LEAST_ONE, "mini_batch_size": AT_LEAST_ONE,
              "min_mini_batches": AT_LEAST_ONE, "value_loss_coef": NON_NEGATIVE, "max_grad_norm": POSITIVE,
              "schedule": OneOf(lambda: ("fixed", "adaptive")), "desired_kl": POSITIVE,
-             "max_learning_rate": POSITIVE, "min_learning_rate": POSITIVE, "noise_std_final": NON_NEGATIVE,
+             "max_learning_rate": UNIT_OPEN_LO, "min_learning_rate": POSITIVE, "noise_std_final": NON_NEGATIVE,
              "noise_std_iterations": AT_LEAST_ONE},
     TrainCfg: {"policy": OneOf(_policies), "num_steps_per_env": AT_LEAST_ONE, "max_iterations": AT_LEAST_ONE,
-               "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": POSITIVE},
+               "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": NOISE_STD},
 }
 """Per-class, per-field limits beyond the type: a :class:`Bound` for numbers (each element of a tuple) or a
 :class:`OneOf` for names. Entries for fields a class does not have are ignored (tests keep the table current)."""
@@ -236,6 +242,8 @@ def _walk(obj: Any, path: str, deferred: list) -> None:
         for x in _numbers(value):
             if isinstance(x, float) and not math.isfinite(x):
                 raise UserError(f"{where} must be a finite number, got {_show(value)}")
+            if isinstance(x, float) and abs(x) > FLOAT32_MAX:
+                raise UserError(f"{where} must fit float32 (magnitude <= {FLOAT32_MAX:.4g}), got {_show(value)}")
         if _is_range(hint) and value[0] > value[1]:
             raise UserError(f"{where} is a (lo, hi) range and needs lo <= hi, got {_show(value)}")
         c = _constraint(type(obj), f.name)

@@ -20,7 +20,15 @@ from loco_warp.cli import (
     run_config_of,
     run_main,
 )
-from loco_warp.runner import build_configs, load_into_runner, make_env, make_runner, save_run_config, saved_activation
+from loco_warp.runner import (
+    TrainingInterrupted,
+    build_configs,
+    load_into_runner,
+    make_env,
+    make_runner,
+    save_run_config,
+    saved_activation,
+)
 
 
 def main() -> None:
@@ -73,7 +81,11 @@ def main() -> None:
                         "wall_clock_s": runner.wall_clock_offset}  # restored by load_into_runner
     save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg, resumed_from)
     print(f"task {spec.name} | {env.num_envs} envs on {env.device} | policy {train_cfg.policy} | logs {log_dir}")
-    runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
+    try:
+        runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
+    except TrainingInterrupted as e:  # Ctrl-C: the iteration in progress finished and was saved (see LocoRunner)
+        print(f"interrupted: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

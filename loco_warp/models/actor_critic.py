@@ -184,12 +184,12 @@ class TokenModel(nn.Module):
     def _tokens(self, proprio: torch.Tensor | None, depth: torch.Tensor | None) -> torch.Tensor:
         """[B, S, d] tokens of one control step (before any fusion)."""
         parts = []
-        if proprio is not None:
-            parts.append(self.proprio_enc(proprio)[:, None])
+        if proprio is not None:  # observations in the model's dtype (float32; float64 after .double())
+            parts.append(self.proprio_enc(proprio.to(self.proprio_enc[-1].weight.dtype))[:, None])
         if depth is not None:
             if depth.dtype == torch.uint8:
                 depth = depth.float() / 255.0
-            parts.append(self.depth_enc(depth.float()))
+            parts.append(self.depth_enc(depth.to(self.depth_enc.patch.weight.dtype)))
         tok = torch.cat(parts, dim=1)
         if self.backbone_type in ("mamba", "transformer"):
             mod = torch.cat([self.mod_emb[:1].expand(self.n_prop, -1), self.mod_emb[1:].expand(self.n_vis, -1)])

@@ -7,7 +7,12 @@ of torch ops over ``[CHUNK, Bt, E, N]`` buffers. ``cpu_scan.c`` is compiled on f
 compiler (``$CC``, else ``cc``; ``-O3 -march=native -ffast-math -fopenmp``) into
 ``$LOCO_WARP_CACHE`` (default ``~/.cache/loco_warp``), keyed by the source, the flags and the CPU model, and
 loaded with ctypes (calls release the GIL). Without a compiler :func:`available` is False and ``auto`` keeps the
-torch scan (one warning)."""
+torch scan (one warning).
+
+The source is compiled with ``-ffast-math`` (vectorized ``expf``/``log1pf``, reassociated reductions) but linked
+without it: a ``-ffast-math`` link adds ``crtfastmath.o``, whose constructor switches on flush-to-zero and
+denormals-are-zero in MXCSR when the library loads, i.e. for the whole process (torch and numpy then read
+``1e-310`` as 0). The scan is float32 only; a float64 model runs the torch scans (``auto`` picks them)."""
 
 from __future__ import annotations
 
@@ -24,7 +29,10 @@ from pathlib import Path
 import torch
 
 _SRC = Path(__file__).with_name("cpu_scan.c")
-_FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp", "-shared", "-fPIC"]
+_FLAGS = ["-O3", "-march=native", "-ffast-math", "-fopenmp", "-fPIC"]
+"""Compile flags (``-c``) of ``cpu_scan.c``."""
+_LINK_FLAGS = ["-shared", "-fopenmp"]
+"""Link flags: no ``-ffast-math`` here (it would link ``crtfastmath.o``; see the module docstring)."""
 _lib: ctypes.CDLL | None = None
 _tried = False
 
@@ -44,16 +52,19 @@ def _build() -> ctypes.CDLL:
     if cc is None:
         raise RuntimeError("no C compiler (set $CC)")
     src = _SRC.read_bytes()
-    key = hashlib.sha256(src + " ".join([cc, *_FLAGS, _cpu_model(), platform.machine()]).encode()).hexdigest()[:16]
+    key = hashlib.sha256(src + " ".join([cc, *_FLAGS, "|", *_LINK_FLAGS, _cpu_model(), platform.machine()])
+                         .encode()).hexdigest()[:16]
     cache = Path(os.environ.get("LOCO_WARP_CACHE", Path.home() / ".cache" / "loco_warp"))
     so = cache / f"cpu_scan_{key}.so"
     if not so.exists():
         cache.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cache) as tmp:  # build aside, then rename: no half-written library
-            out = Path(tmp) / so.name
-            res = subprocess.run([cc, *_FLAGS, str(_SRC), "-o", str(out), "-lm"], capture_output=True, text=True)
-            if res.returncode != 0:
-                raise RuntimeError(f"{cc} failed: {res.stderr.strip()[-500:]}")
+            out, obj = Path(tmp) / so.name, Path(tmp) / "cpu_scan.o"
+            for cmd in ([cc, *_FLAGS, "-c", str(_SRC), "-o", str(obj)],
+                        [cc, *_LINK_FLAGS, str(obj), "-o", str(out), "-lm"]):
+                res = subprocess.run(cmd, capture_output=True, text=True)
+                if res.returncode != 0:
+                    raise RuntimeError(f"{cc} failed: {res.stderr.strip()[-500:]}")
             os.replace(out, so)
     lib = ctypes.CDLL(str(so))
     i, p = ctypes.c_int, ctypes.c_void_p
@@ -92,6 +103,8 @@ class CpuScan(torch.autograd.Function):
     def forward(ctx, u, dt, dt_bias, A, B, C, D, h0, keep=None, chunk: int = 16):
         if not available():
             raise RuntimeError("the compiled CPU scan is not available (no C compiler); use impl='chunked'")
+        if u.dtype == torch.float64:
+            raise ValueError("the compiled CPU scan computes in float32 only, got float64 inputs; use impl='chunked'")
         bt, L, e = u.shape
         n = A.shape[-1]
         xs = [_f32(x) for x in (u, dt, dt_bias, A, B, C, D, h0)]

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from .causal_conv import K_CONV, WarpCausalConv
-from .scan import REDUCTIONS, auto_impl, selective_scan, tiled_bwd_kernel
+from .scan import FP32_ONLY, REDUCTIONS, auto_impl, selective_scan, tiled_bwd_kernel
 
 
 class MambaLayer(nn.Module):
@@ -94,19 +94,24 @@ class MambaLayer(nn.Module):
         """``h [B, L, d]``, ``ssm [B, E, N]``, ``conv [B, E, K-1]`` -> (``[B, L, d]``, new ssm, new conv).
         ``keep [B, L]`` (optional): 0 at tokens where a new episode starts; neither the ssm state nor the conv
         window carries anything across such a token."""
+        # The scan runs in fp32 whatever autocast made of its inputs (bf16 cannot hold the state's decay), in
+        # fp64 in a float64 model (``.double()``: the torch scans; the Warp and C kernels are fp32 only).
+        sdt = torch.float64 if self.A_log.dtype == torch.float64 else torch.float32
+        impl = auto_impl(h.is_cuda, self.d_state, sdt) if self.scan_impl == "auto" else self.scan_impl
+        if sdt == torch.float64 and impl in FP32_ONLY:
+            raise ValueError(f"scan_impl '{impl}' computes in float32 only; a float64 model needs scan_impl "
+                             f"'auto', 'chunked' or 'reference'")
         x_in, z = self.in_proj(h).chunk(2, dim=-1)
-        impl = auto_impl(h.is_cuda, self.d_state) if self.scan_impl == "auto" else self.scan_impl
         if impl == "fused" and self.d_conv == K_CONV:  # one Warp kernel each way
             xc, new_conv = WarpCausalConv.apply(x_in, conv, self.conv_weight, self.conv_bias, keep)
         else:
             xc, new_conv = self.causal_conv(x_in, conv, shifted=not h.is_cuda, keep=keep)
         dt, B, C = torch.split(self.x_proj(xc), [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = self.dt_proj(dt)
-        A = -torch.exp(self.A_log.float())
-        # The scan runs in fp32 whatever autocast made of its inputs (bf16 cannot hold the state's decay).
+        A = -torch.exp(self.A_log.to(sdt))
         gated, new_ssm = selective_scan(  # y * SiLU(z)
-            *(x.float().contiguous() for x in (xc, dt)), self.dt_bias, A, B.float().contiguous(),
-            C.float().contiguous(), self.D, ssm.float(), impl=impl, z=z, keep=keep,
+            *(x.to(sdt).contiguous() for x in (xc, dt)), self.dt_bias.to(sdt), A, B.to(sdt).contiguous(),
+            C.to(sdt).contiguous(), self.D.to(sdt), ssm.to(sdt), impl=impl, z=z, keep=keep,
             block=self.scan_block, chunk=self.scan_chunk, reduce=self.scan_reduce, split=self.scan_state_split,
             max_registers=self.scan_max_registers,
         )
@@ -126,9 +131,11 @@ class MambaBackbone(nn.Module):
         self.layers = nn.ModuleList(MambaLayer(d_model, **kw) for _ in range(num_layers))
 
     def zero_state(self, batch: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Zeros in the layers' dtype (float32, float64 after ``.double()``)."""
         ds, dc = self.layers[0].state_dims()
-        n = len(self.layers)
-        return torch.zeros(n, batch, ds, device=device), torch.zeros(n, batch, dc, device=device)
+        n, dtype = len(self.layers), self.layers[0].A_log.dtype
+        return (torch.zeros(n, batch, ds, device=device, dtype=dtype),
+                torch.zeros(n, batch, dc, device=device, dtype=dtype))
 
     def forward(self, tokens: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor], checkpoint_layers: bool = False,
                 keep: torch.Tensor | None = None):

@@ -741,6 +741,10 @@ class WarpTiledScan(torch.autograd.Function):
                 gz if ctx.gated else None, None, None, None, None, None, None)
 
 
+FP32_ONLY = ("fused", "warp", "cpu")
+"""Implementations that compute in float32 only (Warp and C kernels); float64 inputs are refused."""
+
+
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
     """What ``impl="auto"`` runs: the fused Warp kernels on CUDA (H100: fwd+bwd 44 ms vs 64 for "warp"); on the
     CPU the compiled C scan (:mod:`loco_warp.models.cpu_scan`; 2-core CPU, 16 x 1560 x 128: fwd+bwd 210 vs 942 ms
@@ -765,6 +769,9 @@ def selective_scan(u, dt, dt_bias, A, B, C, D, h0, impl: str = "auto", z=None, k
     register cap (:func:`tiled_bwd_kernel`)."""
     if impl == "auto":
         impl = auto_impl(u.is_cuda, A.shape[-1], u.dtype)
+    if impl in FP32_ONLY and u.dtype == torch.float64:
+        raise ValueError(f"the '{impl}' scan computes in float32 only, got float64 inputs; use impl 'auto', "
+                         f"'chunked' or 'reference'")
     if impl == "fused":
         return WarpTiledScan.apply(u, dt, dt_bias, A, B, C, D, h0, z, keep, block, chunk, reduce, split,
                                    max_registers)

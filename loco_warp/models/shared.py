@@ -131,10 +131,24 @@ class LocoPPO(PPO):
         super().__init__(actor, critic, storage, **kwargs)
 
     def update(self):
+        self._zero_missing_start_states()
         out = super().update()
         self.noise_iteration += 1
         self.anneal_noise()
         return out
+
+    def _zero_missing_start_states(self) -> None:
+        """Give the storage zero start states where a recurrent model had none to store: a model's state is None
+        until its first step, so a 1-step rollout (``num_steps_per_env=1``) of a fresh run stores none, and the
+        recurrent mini-batches would hand the model None. The rollout started from zeros; so does the update."""
+        st = self.storage
+        steps = 1 if isinstance(st, PackedRolloutStorage) else st.num_transitions_per_env
+        for attr, model in (("saved_hidden_state_a", self._raw_actor), ("saved_hidden_state_c", self._raw_critic)):
+            zero_state = getattr(getattr(model, "backbone", None), "zero_state", None)
+            if getattr(st, attr) is not None or not getattr(model, "is_recurrent", False) or zero_state is None:
+                continue
+            setattr(st, attr, [torch.zeros(steps, *z.shape, dtype=z.dtype, device=z.device)
+                               for z in zero_state(st.num_envs, st.device)])
 
     def noise_std_ceiling(self, iteration: int) -> float | None:
         """Upper bound of the action noise's std after ``iteration`` updates: log-linear from the initial std to

@@ -1,0 +1,183 @@
+"""Training that has to stop on the outside's word: a checkpoint that cannot be written (disk full) and Ctrl-C
+(SIGINT). Both end with one line; the checkpoints on disk are complete and load."""
+
+from __future__ import annotations
+
+import errno
+import glob
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from argparse import Namespace
+
+import pytest
+from conftest import make_env
+
+import loco_warp.checkpoints as checkpoints
+from loco_warp.checkpoints import list_checkpoints, read_checkpoint
+from loco_warp.runner import TrainingInterrupted, build_configs, make_runner
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SMALL = ["--task", "thin_obstacle", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
+         "--set", "env.episode_length=40", "env.camera.enabled=False", "train.num_steps_per_env=4",
+         "train.save_interval=1", "train.ppo.num_learning_epochs=1", "train.ppo.min_mini_batches=2"]
+
+
+def _script(name, *args, capsys):
+    """scripts/<name>'s main() in this process; (exit code, stdout, stderr)."""
+    import runpy
+
+    from loco_warp.cli import run_main
+
+    main = runpy.run_path(os.path.join(ROOT, "scripts", name), run_name="in_test")["main"]
+    argv, sys.argv = sys.argv, [name, *args]
+    try:
+        run_main(main)
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    finally:
+        sys.argv = argv
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+class _FullDisk:
+    """``os`` for loco_warp.checkpoints whose checkpoint file of save number ``fail_at`` (1-based) takes half the
+    bytes and then raises ENOSPC, as a full disk does."""
+
+    def __init__(self, fail_at: int):
+        self.fail_at, self.saves = fail_at, 0
+
+    def __getattr__(self, name):
+        return getattr(os, name)
+
+    def fdopen(self, fd, *args, **kwargs):
+        f = os.fdopen(fd, *args, **kwargs)
+        self.saves += 1
+        if self.saves != self.fail_at:
+            return f
+        real_write = f.write
+
+        def write(data):
+            real_write(bytes(data[: len(data) // 2]))
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        f.write = write
+        return f
+
+
+def test_checkpoint_write_failure_stops_training_in_one_line_and_keeps_the_previous_checkpoint(
+        tmp_path, monkeypatch, capsys):
+    disk = _FullDisk(fail_at=2)
+    monkeypatch.setattr(checkpoints, "os", disk)
+    root = tmp_path / "logs"
+    code, out, err = _script("train.py", *SMALL, "--max_iterations", "5", "--log_root", str(root), capsys=capsys)
+    assert code == 3, (code, err[-2000:])
+    lines = [ln for ln in err.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and err.strip().splitlines()[-1] == lines[0], err[-2000:]
+    msg = lines[0]
+    assert "ENOSPC" in msg and "No space left on device" in msg and "model_1.pt" in msg, msg
+    assert "iteration 1" in msg and "model_0.pt" in msg, msg
+    (run,) = glob.glob(str(root / "thin_obstacle" / "*"))
+    assert [os.path.basename(p) for p in list_checkpoints(run)] == ["model_0.pt"]
+    assert not glob.glob(os.path.join(run, ".*.tmp"))  # the half-written file was removed
+    assert disk.saves == 2  # training stopped at the failed write: no further iteration, no retry
+    ckpt = read_checkpoint(os.path.join(run, "model_0.pt"))
+    assert ckpt["iter"] == 0 and ckpt["actor_state_dict"]
+
+
+def test_sigint_finishes_the_iteration_writes_a_final_checkpoint_and_exits_in_one_line(tmp_path):
+    """scripts/train.py gets SIGINT after its first checkpoint: it ends the iteration in progress, saves it
+    atomically, exits with 130 and one line on stderr naming the final checkpoint, which loads."""
+    root = tmp_path / "logs"
+    with open(tmp_path / "out.txt", "w") as out, open(tmp_path / "err.txt", "w") as err:
+        proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "scripts", "train.py"), *SMALL,
+                                 "--max_iterations", "100000", "--log_root", str(root)],
+                                cwd=ROOT, stdout=out, stderr=err, text=True)
+        try:
+            t0 = time.time()
+            while not glob.glob(str(root / "thin_obstacle" / "*" / "model_0.pt")):
+                assert proc.poll() is None, (tmp_path / "err.txt").read_text()[-3000:]
+                assert time.time() - t0 < 300, "no checkpoint after 300 s"
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGINT)
+            rc = proc.wait(timeout=300)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    stderr = (tmp_path / "err.txt").read_text()
+    assert rc == 130, (rc, stderr[-3000:])
+    lines = [ln for ln in stderr.strip().splitlines() if ln.startswith("interrupted:")]
+    assert len(lines) == 1 and stderr.strip().splitlines()[-1] == lines[0], stderr[-3000:]
+    assert not [ln for ln in stderr.splitlines() if ln.startswith(("Traceback", "error:"))], stderr[-3000:]
+    m = re.fullmatch(r"interrupted: stopped after iteration (\d+) \(SIGINT\); final checkpoint (\S+model_(\d+)\.pt)",
+                     lines[0])
+    assert m and m.group(1) == m.group(3), lines[0]
+    assert "interrupt: finishing iteration" in (tmp_path / "out.txt").read_text()
+    it, path = int(m.group(1)), m.group(2)
+    run = os.path.dirname(path)
+    assert list_checkpoints(run)[0] == path and not glob.glob(os.path.join(run, ".*.tmp"))
+    ckpt = read_checkpoint(path)
+    assert ckpt["iter"] == it >= 1 and ckpt["optimizer_state_dict"]["state"]
+
+
+@pytest.fixture(scope="module")
+def bare_env():
+    return make_env("thin_obstacle", 4, episode_length=40, camera__enabled=False)
+
+
+def _runner(env, log_dir):
+    _, env_cfg, train_cfg = build_configs(Namespace(task="thin_obstacle", num_envs=4, device="cpu",
+                                                    policy="proprio_mlp", set=SMALL[SMALL.index("--set") + 1:]))
+    train_cfg.policy_kwargs = {"proprio_hidden": (32,), "head_hidden": (32,)}
+    env.cfg.steps_per_iteration = env_cfg.steps_per_iteration
+    runner, _ = make_runner(env, train_cfg, log_dir=log_dir)
+    return runner
+
+
+def _sigint_in_update(runner, iteration: int, times: int):
+    """Send ``times`` SIGINTs to this process in the middle of iteration ``iteration``'s PPO update."""
+    update, calls = runner.alg.update, []
+
+    def interrupted_update():
+        calls.append(1)
+        if len(calls) == iteration + 1:
+            for _ in range(times):
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)  # the handler runs before the next signal
+        return update()
+
+    runner.alg.update = interrupted_update
+
+
+def test_sigint_in_process_saves_the_iteration_in_progress_and_restores_the_handler(bare_env, tmp_path):
+    runner = _runner(bare_env, str(tmp_path))
+    runner.cfg["save_interval"] = 1000  # only iteration 0 and the final one are saved
+    _sigint_in_update(runner, iteration=2, times=1)
+    with pytest.raises(TrainingInterrupted) as e:
+        runner.learn(50)
+    assert e.value.checkpoint == str(tmp_path / "model_2.pt")
+    assert str(e.value) == f"stopped after iteration 2 (SIGINT); final checkpoint {tmp_path / 'model_2.pt'}"
+    assert [os.path.basename(p) for p in list_checkpoints(str(tmp_path))] == ["model_2.pt", "model_0.pt"]
+    assert read_checkpoint(e.value.checkpoint)["iter"] == 2 == runner.current_learning_iteration
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_second_sigint_abandons_the_iteration_without_a_checkpoint(bare_env, tmp_path):
+    runner = _runner(bare_env, str(tmp_path))
+    _sigint_in_update(runner, iteration=1, times=2)
+    with pytest.raises(TrainingInterrupted) as e:
+        runner.learn(50)
+    assert e.value.checkpoint is None
+    assert str(e.value).startswith("second SIGINT: abandoned iteration 1 without a final checkpoint")
+    assert str(tmp_path / "model_0.pt") in str(e.value)
+    assert [os.path.basename(p) for p in list_checkpoints(str(tmp_path))] == ["model_0.pt"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # a later learn() starts afresh: no leftover interrupt
+    runner.learn(1)
+    assert runner.current_learning_iteration == 1
