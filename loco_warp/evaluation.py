@@ -116,10 +116,23 @@ class EpisodeRecorder:
 
 
 class StochasticPolicy:
-    """An rsl-rl policy model that samples its actions (the training-time behaviour) instead of taking the mean."""
+    """An rsl-rl policy model that samples its actions (the training-time behaviour) instead of taking the mean.
 
-    def __init__(self, policy) -> None:
+    ``noise_scale`` multiplies the action noise's std (pre-tanh) of the policy's Gaussian: 1 samples as in
+    training, 0 < s < 1 between that and the mean action. The policy's std parameter is changed in place (the
+    policy is an inference copy that is not trained on)."""
+
+    def __init__(self, policy, noise_scale: float = 1.0) -> None:
+        if not noise_scale > 0 or not math.isfinite(noise_scale):
+            raise ValueError(f"noise_scale must be a finite number > 0, got {noise_scale}")
         self.policy = policy
+        if noise_scale != 1.0:
+            dist = getattr(policy, "distribution", None)
+            param = getattr(dist, "log_std_param", None)
+            if param is None:
+                raise ValueError("noise_scale needs a policy with a log-std Gaussian (the tanh-Gaussian head)")
+            with torch.no_grad():
+                param.add_(math.log(noise_scale))
 
     def __call__(self, obs):
         return self.policy(obs, stochastic_output=True)

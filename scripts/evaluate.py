@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import math
 import os
 import sys
 import time
@@ -64,7 +65,14 @@ def main() -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="where eval.json / eval.md go")
     p.add_argument("--stochastic", action="store_true",
                    help="sample the actions as in training instead of the deterministic mean action")
+    p.add_argument("--noise_scale", type=float, default=None, metavar="S",
+                   help="with sampled actions, multiply the policy's action-noise std by S (0 < S; implies "
+                        "--stochastic): how much of the gait rides on the noise")
     args = p.parse_args()
+    if args.noise_scale is not None:
+        if not (args.noise_scale > 0 and math.isfinite(args.noise_scale)):
+            raise UserError(f"--noise_scale must be a finite number > 0, got {args.noise_scale}")
+        args.stochastic = True
     try:
         args.device = resolve_device(args.device)
     except ValueError as e:
@@ -111,7 +119,7 @@ def main() -> None:
                 import torch
 
                 torch.manual_seed(env_cfg.seed)  # the action samples, reproducible per run
-                policy = StochasticPolicy(policy)
+                policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
             train_preset = ((run_cfg or {}).get("env") or {}).get("reward_preset")
             if train_preset and train_preset != env_cfg.reward_preset:
                 print(f"note: {path} was trained with reward preset '{train_preset}'; its returns here are under "
@@ -148,7 +156,8 @@ def main() -> None:
         "meta": {
             "episodes": args.episodes, "seed": seed, "num_envs": args.num_envs, "device": args.device,
             "overrides": args.set, "command": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "policy_output": "stochastic" if args.stochastic else "deterministic",
+            "policy_output": ("deterministic" if not args.stochastic else "stochastic" if not args.noise_scale
+                              else f"stochastic, noise x{args.noise_scale:g}"),
             "std": "population (ddof=0): over episodes per run, over runs' means",
             "episode_selection": "per-env quotas of consecutive episodes from the env's start, every one complete",
             "metrics": METRICS,

@@ -51,7 +51,13 @@ def main() -> None:
     p.add_argument("--video_size", type=parse_size, default=(320, 240), metavar="WxH", help="video frame size")
     p.add_argument("--viewer", nargs=2, default=None, metavar=("KIND", "FILE"),
                    help="hand the rollout to a Newton viewer; only 'usd FILE.usd' (time-sampled USD)")
+    p.add_argument("--stochastic", action="store_true",
+                   help="sample the actions as in training instead of taking the mean action")
+    p.add_argument("--noise_scale", type=float, default=None, metavar="S",
+                   help="with sampled actions, multiply the action-noise std by S (implies --stochastic)")
     args = p.parse_args()
+    if args.noise_scale is not None and not (0 < args.noise_scale < float("inf")):
+        raise UserError(f"--noise_scale must be a finite number > 0, got {args.noise_scale}")
     if args.num_envs is None:
         args.num_envs = 16
     if args.video:
@@ -71,6 +77,11 @@ def main() -> None:
     runner, _ = make_runner(env, train_cfg, log_dir=None)
     load_into_runner(runner, path, ckpt, load_optimizer=False)
     policy = runner.get_inference_policy(env.device)
+    if args.stochastic or args.noise_scale is not None:
+        from loco_warp.evaluation import StochasticPolicy
+
+        torch.manual_seed(env_cfg.seed)  # the action samples, reproducible
+        policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
     print(f"playing {path} on task {spec.name} ({env.num_envs} envs, policy {train_cfg.policy})")
 
     if args.record:

@@ -399,3 +399,39 @@ def test_stochastic_evaluation_samples_and_says_so(seeds, tmp_path):
     assert report["meta"]["policy_output"] == "stochastic"
     assert "stochastic policy" in (tmp_path / "eval.md").read_text()
     _check_run(report["runs"][0], 2, 2)
+
+
+def test_noise_scale_scales_the_policys_action_std_and_refuses_bad_values():
+    from loco_warp.evaluation import StochasticPolicy
+    from loco_warp.models.distributions import TanhGaussianDistribution
+
+    class Policy:  # an rsl-rl policy with the tanh-Gaussian head: samples from its distribution
+        def __init__(self):
+            self.distribution = TanhGaussianDistribution(12, init_std=0.2)
+
+        def __call__(self, obs, stochastic_output=False):
+            self.distribution.update(torch.zeros(4096, 12))
+            return self.distribution.sample() if stochastic_output else torch.zeros(4096, 12)
+
+        def reset(self, dones=None):
+            pass
+
+    torch.manual_seed(0)
+    full = StochasticPolicy(Policy())(None)
+    torch.manual_seed(0)
+    half = StochasticPolicy(Policy(), noise_scale=0.5)(None)
+    # tanh(u) with u ~ N(0, s): at s = 0.2 and 0.1 the spread of atanh(a) is the std itself
+    assert torch.atanh(full).std().item() == pytest.approx(0.2, rel=0.03)
+    assert torch.atanh(half).std().item() == pytest.approx(0.1, rel=0.03)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="noise_scale"):
+            StochasticPolicy(Policy(), noise_scale=bad)
+
+    class NoHead:
+        def __call__(self, obs, stochastic_output=False):
+            return torch.zeros(1)
+
+    with pytest.raises(ValueError, match="log-std"):
+        StochasticPolicy(NoHead(), noise_scale=0.5)
+    _one_line_error(run("evaluate.py", "--noise_scale", "0", "--device", "cpu"), "--noise_scale")
+    _one_line_error(run("play.py", "--noise_scale", "-2", "--device", "cpu"), "--noise_scale")
