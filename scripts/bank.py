@@ -84,6 +84,8 @@ def bank_run(source: str, bank: str, where: str) -> str:
     earlier = [r for r in record if r["segment"] != segment]
     if resumed and resumed.get("run") == os.path.basename(os.path.normpath(bank)) and earlier:
         resumed["run"] = earlier[-1]["segment"]  # resumed from the bank: its parent is the bank's newest segment
+    if resumed and resumed.get("checkpoint"):
+        resumed["checkpoint"] = os.path.basename(str(resumed["checkpoint"]))  # no machine's paths in the bank
     seg_dir = os.path.join(bank, "runs", segment)
     if os.path.isdir(seg_dir):
         shutil.rmtree(seg_dir)
