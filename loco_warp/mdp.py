@@ -14,18 +14,16 @@ Rewards
 -------
 
 The paper's reward is ``r = v_x + 0.005 * (-||tau||^2) + 0.1 * alive``. Taken literally (``||tau||^2`` of the
-instantaneous torques, in N^2*m^2), a standing A1 earns about -0.28 per control step and random actions about
--10 (energy alone), so every episode scores better the sooner it ends: PPO's nearest optimum is to fall. The
-presets (``EnvCfg.reward_preset``):
+instantaneous torques, in N^2*m^2), the energy term outweighs the alive bonus even for a standing robot, so every
+episode scores better the sooner it ends: PPO's nearest optimum is to fall (per-step figures of every preset:
+docs/design.md#reward-presets). The presets (``EnvCfg.reward_preset``):
 
 =================== ==========================================================================================
 ``learnable``       (default) the paper's three terms with the energy as ``||tau||^2`` times the 5 ms physics step,
                     averaged over the control step's substeps [N^2*m^2*s] (as the reference code multiplies by its
-                    time step; the paper's weight then costs ~-0.002 per step at rest, not -0.35), the forward
-                    velocity capped at 1 m/s, and -20 for an episode that ends in a fall or stuck against an
-                    obstacle. Measured on the CPU (proprio_mlp, 64 envs, 150k steps, README): with the energy
-                    integrated over the whole 20 ms step instead (4x the cost), exploration noise alone costs
-                    more than the alive bonus and the distance walked rose half as fast.
+                    time step), the forward velocity capped at 1 m/s, and -20 for an episode that ends in a fall
+                    or stuck against an obstacle. Why the 5 ms step and not the 20 ms control step:
+                    docs/learning.md#which-reward-is-learnable.
 ``paper_literal``   exactly the formula as printed: ``v_x - 0.005 ||tau||^2 + 0.1``.
 ``locotransformer`` the public LocoTransformer code the paper builds on: ``v_t^2 - (min(v_x, v_t) - v_t)^2``
                     with v_t = 1 m/s, minus ``v_z^2``; energy ``-0.005 * 0.0025 s * ||tau||^2``; alive -0.05;

@@ -62,7 +62,7 @@ class MambaLayer(nn.Module):
     def causal_conv(self, x_in: torch.Tensor, conv: torch.Tensor, shifted: bool, keep: torch.Tensor | None = None):
         """SiLU(causal depthwise conv) of ``x_in [B, L, E]`` continued from ``conv [B, E, K-1]`` (the previous
         call's last K-1 inputs) -> (``xc [B, L, E]``, new conv state). ``shifted``: as K shifted multiply-adds in
-        ``[B, L, E]`` (no transposes; on 2 CPU cores fwd+bwd 184 -> 154 ms per layer and mini-batch) instead of
+        ``[B, L, E]`` (no transposes; faster on the CPU: docs/benchmarking.md#cpu) instead of
         ``F.conv1d`` on ``[B, E, L]`` (cuDNN on the GPU). Both give the same values. ``keep [B, L]``: 0 at tokens
         that start a new episode; the inputs before such a token are masked out of its window and the later ones
         (and out of the new conv state), always on the shifted path."""

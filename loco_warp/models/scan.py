@@ -20,11 +20,11 @@ it as part of the decay: no state and no gradient crosses a reset.
 * :class:`WarpScan` -- the same algorithm as fused Warp kernels (one thread per (batch, channel), the
   state in registers, chunk checkpoints); the backward runs one kernel per chunk that recomputes the chunk's
   states and writes the per-channel terms of dB and the states channel-last (coalesced), and torch reduces
-  them over channels to dB and dC. Runs on CUDA and on the Warp CPU device. (A single-launch backward with
-  256-way atomics on dB/dC was 2.3x slower on an H100: 172.5 vs 73.5 ms, 512 x 1560 tokens.)
+  them over channels to dB and dC. Runs on CUDA and on the Warp CPU device. (Why not one launch with atomics on
+  dB/dC: docs/benchmarking.md#where-does-the-updates-time-go.)
 * :class:`WarpTiledScan` (``impl="fused"``) -- WarpScan's forward, the backward in one tiled launch whose
   blocks reduce dB and dC over channels token by token (no per-channel terms in memory), and optionally the
-  Mamba gate fused in (``z``: returns ``y * SiLU(z)``). H100, 512 x 1560 x 256, fwd + bwd: 43.8 vs 63.6 ms.
+  Mamba gate fused in (``z``: returns ``y * SiLU(z)``); the CUDA default (docs/benchmarking.md).
 
 * :class:`loco_warp.models.cpu_scan.CpuScan` (``impl="cpu"``) -- ChunkedScan's algorithm as compiled C for the
   CPU (OpenMP over the trajectories, SIMD over the states); built on first use when a C compiler exists.
@@ -746,10 +746,9 @@ FP32_ONLY = ("fused", "warp", "cpu")
 
 
 def auto_impl(is_cuda: bool, n_state: int, dtype=torch.float32) -> str:
-    """What ``impl="auto"`` runs: the fused Warp kernels on CUDA (H100: fwd+bwd 44 ms vs 64 for "warp"); on the
-    CPU the compiled C scan (:mod:`loco_warp.models.cpu_scan`; 2-core CPU, 16 x 1560 x 128: fwd+bwd 210 vs 942 ms
-    for "chunked") when a C compiler built it, else torch's chunked loop (the single-threaded Warp CPU device is
-    slower than both)."""
+    """What ``impl="auto"`` runs, the fastest measured per device (docs/benchmarking.md): the fused Warp kernels
+    on CUDA; on the CPU the compiled C scan (:mod:`loco_warp.models.cpu_scan`) when a C compiler built it, else
+    torch's chunked loop; float64 inputs always get the chunked loop."""
     if is_cuda:
         return "fused" if n_state == N_STATE and dtype == torch.float32 else "chunked"
     from .cpu_scan import available
