@@ -1,10 +1,165 @@
-"""PPO / runner configuration (dataclasses) and its translation into rsl-rl's ``train_cfg`` dict."""
+"""PPO / runner / model configuration (dataclasses) and its translation into rsl-rl's ``train_cfg`` dict."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
+
+SCAN_IMPLS = ("auto", "fused", "cpu", "chunked", "warp", "reference")
+"""Selective-scan implementations (:func:`loco_warp.models.scan.selective_scan`)."""
+
+
+@dataclass(kw_only=True)
+class ExperimentalScanCfg:
+    """Levers of the fused CUDA scan's backward that are built and checked against the reference
+    (scripts/gpu_host/scancheck.py) but not yet timed: each is off by default until a GPU timing shows a gain
+    (docs/benchmarking.md#fast-math-and-a-shuffle-reduction-not-yet-timed)."""
+
+    fast_math: bool = False
+    """CUDA fast math (approximate exp, log and division; denormals flushed) for the Warp scan kernels. A Warp
+    module option, so one setting holds for the whole process (the last model built sets it); ignored on the
+    CPU."""
+    reduce: str = "tile"
+    """How the fused backward sums dB and dC over a block's channels per token: "tile" (Warp's ``tile_sum``) or
+    "shuffle" (warp shuffles and one barrier; CUDA only, elsewhere it runs "tile")."""
+    state_split: int = 1
+    """Passes of the fused backward over the SSM states, 1, 2 or 4: fewer registers per thread, one sweep of the
+    sequence per pass (docs/benchmarking.md#registers-of-the-scans-backward)."""
+    max_registers: int | None = None
+    """CUDA register cap per thread of the fused backward (``__maxnreg__``, 32..255); None: the compiler's choice."""
+
+
+@dataclass(kw_only=True)
+class ScanCfg:
+    """Selective scan of the Mamba layers (:mod:`loco_warp.models.scan`): which implementation runs it, and the
+    fused CUDA scan's sizes. None of it changes the weights: a checkpoint plays with any scan."""
+
+    impl: str = "auto"
+    """One of :data:`SCAN_IMPLS`. "auto": "fused" (Warp kernels) on CUDA with d_state 16 and fp32, else "cpu" (the
+    compiled C scan) on the CPU when a C compiler built it, else "chunked" (torch). "warp": the unfused Warp
+    kernels; "reference": the autograd loop the tests compare against (memory O(tokens x states))."""
+    block: int = 256
+    """Channels per block of the fused backward [channels], at most 1024 (a divisor of the Mamba inner width,
+    else the whole width)."""
+    chunk: int = 16
+    """Tokens between the states the fused forward stores for its backward [tokens]: fewer stored states for more
+    recompute (docs/benchmarking.md#scan-chunk-measured-not-worth-it)."""
+    experimental: ExperimentalScanCfg = field(default_factory=ExperimentalScanCfg)
+    """Untimed levers of the fused backward, off by default."""
+
+
+@dataclass(kw_only=True)
+class ModelCfg:
+    """Sizes and settings of the policy (:class:`~loco_warp.models.TokenModel`: actor, and critic or value head).
+    The backbone and which observation groups it reads come from ``TrainCfg.policy``."""
+
+    d_model: int = 128
+    """Token width d."""
+    num_tokens: int = 64
+    """Depth tokens per control step: 256 (16x16 patches of 4x4 px), 64 (8x8) or 32 (8x4)."""
+    proprio_hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the proprioception MLP (before its projection to d); at least one."""
+    head_hidden: tuple[int, ...] = (256, 256)
+    """Hidden widths of the policy and value heads; at least one."""
+    num_layers: int = 2
+    """Mamba layers (mamba policies) or self-attention layers (transformer policies)."""
+    d_state: int = 16
+    """SSM state size N per channel (the fused CUDA scan is compiled for 16)."""
+    d_conv: int = 4
+    """Kernel width of the Mamba layers' causal convolution [tokens]."""
+    expand: int = 2
+    """Mamba inner width E = expand x d."""
+    num_heads: int = 4
+    """Attention heads of the transformer policies (d_model must be a multiple of it)."""
+    activation: str = "elu"
+    """MLP activation, "elu" or "relu": ReLU heads can die and leave a constant action (docs/design.md#elu-mlps)."""
+    checkpoint_layers: bool = False
+    """Recompute each Mamba layer in the backward instead of keeping its activations: less GPU memory, more
+    time; ignored on the CPU."""
+    scan: ScanCfg = field(default_factory=ScanCfg)
+    """Selective scan of the Mamba layers."""
+
+    def kwargs(self) -> dict[str, Any]:
+        """The :class:`~loco_warp.models.TokenModel` constructor arguments of this config (flat, as rsl-rl's
+        actor and critic config dicts pass them): :data:`MODEL_ARGS`' names."""
+        out = {arg: _get(self, path) for arg, path in MODEL_ARGS.items()}
+        out["scan_max_registers"] = out["scan_max_registers"] or 0  # TokenModel: 0 = the compiler's choice
+        return out
+
+
+MODEL_ARGS: dict[str, str] = {
+    **{name: name for name in ("d_model", "num_tokens", "proprio_hidden", "head_hidden", "num_layers", "d_state",
+                               "d_conv", "expand", "num_heads", "activation", "checkpoint_layers")},
+    "scan_impl": "scan.impl", "scan_block": "scan.block", "scan_chunk": "scan.chunk",
+    "scan_fast_math": "scan.experimental.fast_math", "scan_reduce": "scan.experimental.reduce",
+    "scan_state_split": "scan.experimental.state_split", "scan_max_registers": "scan.experimental.max_registers",
+}
+"""TokenModel constructor argument -> field path in :class:`ModelCfg`; also how the deprecated
+``train.policy_kwargs`` keys (runs saved before ``train.model``, old ``--set`` lines) map onto ``train.model``."""
+
+
+def _get(obj: Any, path: str) -> Any:
+    for name in path.split("."):
+        obj = getattr(obj, name)
+    return obj
+
+
+def set_field(root: Any, path: str, value: Any) -> None:
+    """Set the dataclass field at dotted ``path`` under ``root``; a list becomes a tuple where the field holds a
+    tuple (JSON has no tuples). ValueError for a path that names no field."""
+    *parents, leaf = path.split(".")
+    obj = root
+    for name in parents:
+        obj = getattr(obj, name, None)
+        if not dataclasses.is_dataclass(obj):
+            raise ValueError(f"unknown config field '{path}'")
+    if leaf not in {f.name for f in dataclasses.fields(obj)}:
+        raise ValueError(f"unknown config field '{path}'")
+    if isinstance(getattr(obj, leaf), tuple) and isinstance(value, list):
+        value = tuple(value)
+    setattr(obj, leaf, value)
+
+
+def legacy_model_paths(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Deprecated ``train.policy_kwargs`` (TokenModel constructor overrides) -> ``{path under train: value}``:
+    ``scan_reduce`` -> ``model.scan.experimental.reduce``, ``mixed_precision`` -> ``mixed_precision``;
+    ``scan_max_registers=0`` (the compiler's choice) -> None. ValueError (one line) for any other key."""
+    out: dict[str, Any] = {}
+    for key, value in policy_kwargs.items():
+        if key == "mixed_precision":
+            out["mixed_precision"] = value
+        elif key in MODEL_ARGS:
+            out[f"model.{MODEL_ARGS[key]}"] = None if key == "scan_max_registers" and value == 0 else value
+        else:
+            raise ValueError(f"unknown config field 'train.policy_kwargs.{key}' (model arguments: "
+                             f"{', '.join([*MODEL_ARGS, 'mixed_precision'])})")
+    return out
+
+
+def model_cfg_from_dict(data: dict[str, Any]) -> ModelCfg:
+    """A :class:`ModelCfg` from its :func:`~loco_warp.config.to_dict` form (a saved run's ``train.model``); fields
+    it lacks keep their defaults. ValueError for a key that names no field."""
+    model = ModelCfg()
+
+    def visit(d: dict, prefix: str) -> None:
+        for key, value in d.items():
+            path = f"{prefix}{key}"
+            if isinstance(value, dict) and dataclasses.is_dataclass(_get_or_none(model, path)):
+                visit(value, f"{path}.")
+            else:
+                set_field(model, path, value)
+
+    visit(data, "")
+    return model
+
+
+def _get_or_none(obj: Any, path: str) -> Any:
+    try:
+        return _get(obj, path)
+    except AttributeError:
+        return None
 
 
 @dataclass(kw_only=True)
@@ -66,6 +221,8 @@ class TrainCfg:
 
     policy: str = "mamba"
     """Actor-critic architecture (``--policy``)."""
+    model: ModelCfg = field(default_factory=ModelCfg)
+    """Sizes and settings of the policy's model (``--set train.model.<field>=...``)."""
     shared_trunk: bool = True
     """One backbone whose h_t feeds a policy head and a value head (the paper's model, trained by
     ``SharedTrunkPPO``); False builds a separate critic with its own encoders and backbone."""
@@ -75,8 +232,6 @@ class TrainCfg:
     """bf16 autocast of the policy trunk in the rollout and the update (matmuls and convs in bf16; the scan,
     layer norms, recurrent state, heads and distribution in fp32). Off by default until a learning curve
     shows it matches fp32."""
-    policy_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Overrides of the model's constructor arguments (sizes, token count...)."""
     num_steps_per_env: int = 24
     """Rollout length per env per iteration."""
     max_iterations: int = 1500
@@ -101,9 +256,8 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
 
     p = cfg.ppo
     samples = num_envs * cfg.num_steps_per_env
-    kwargs = {"mixed_precision": True, **cfg.policy_kwargs} if cfg.mixed_precision else dict(cfg.policy_kwargs)
-    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk,
-                                          init_noise_std=cfg.init_noise_std, **kwargs)
+    actor, critic, algorithm = model_cfgs(cfg.policy, shared_trunk=cfg.shared_trunk, init_noise_std=cfg.init_noise_std,
+                                          mixed_precision=cfg.mixed_precision, **cfg.model.kwargs())
     num_mini_batches = min(num_envs, max(p.min_mini_batches, math.ceil(samples / p.mini_batch_size)))
     return {
         "num_steps_per_env": cfg.num_steps_per_env,

@@ -9,7 +9,8 @@ The dataclass tree is walked generically: every field's value must match its ann
 callables, nested configs), every float (also inside tuples) must be finite, and every ``tuple[float, float]``
 is a ``(lo, hi)`` range with ``lo <= hi``. Field-specific limits that no annotation can express live in the small
 table :data:`CONSTRAINTS` (applied to scalars and to each element of tuples), cross-field rules in
-:func:`_check_cross`. New fields are type-checked with no edit here.
+:func:`_check_cross` (env) and :func:`_check_model` (``train.model``). New fields are type-checked with no edit
+here.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import functools
-import inspect
 import math
 import re
 import types
@@ -28,7 +28,7 @@ from typing import Any
 
 from .cli import UserError
 from .config import CameraCfg, DomainRandCfg, EnvCfg, FaultCfg, ObstacleCfg, SimCfg, TerminationCfg, TerrainCfg
-from .train_cfg import PPOCfg, TrainCfg
+from .train_cfg import SCAN_IMPLS, ExperimentalScanCfg, ModelCfg, PPOCfg, ScanCfg, TrainCfg
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,30 @@ def _fault_kinds():
     return KINDS
 
 
+def _token_counts():
+    from .models import DepthTokenizer
+
+    return tuple(sorted(DepthTokenizer.GRIDS))
+
+
+def _activations():
+    from .models.actor_critic import ACTIVATIONS
+
+    return tuple(ACTIVATIONS)
+
+
+def _reductions():
+    from .models.scan import REDUCTIONS
+
+    return REDUCTIONS
+
+
+def _state_splits():
+    from .models.scan import STATE_SPLITS
+
+    return STATE_SPLITS
+
+
 CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     SimCfg: {"dt": POSITIVE, "substeps": AT_LEAST_ONE, "iterations": AT_LEAST_ONE, "ls_iterations": AT_LEAST_ONE,
              "nconmax": AT_LEAST_ONE, "njmax": AT_LEAST_ONE},
@@ -119,6 +143,13 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
              "schedule": OneOf(lambda: ("fixed", "adaptive")), "desired_kl": POSITIVE,
              "max_learning_rate": UNIT_OPEN_LO, "min_learning_rate": POSITIVE, "noise_std_final": NON_NEGATIVE,
              "noise_std_iterations": AT_LEAST_ONE},
+    ModelCfg: {"d_model": AT_LEAST_ONE, "num_tokens": OneOf(_token_counts), "proprio_hidden": AT_LEAST_ONE,
+               "head_hidden": AT_LEAST_ONE, "num_layers": AT_LEAST_ONE, "d_state": AT_LEAST_ONE,
+               "d_conv": AT_LEAST_ONE, "expand": AT_LEAST_ONE, "num_heads": AT_LEAST_ONE,
+               "activation": OneOf(_activations)},
+    ScanCfg: {"impl": OneOf(lambda: SCAN_IMPLS), "block": Bound(1, 1024), "chunk": AT_LEAST_ONE},
+    ExperimentalScanCfg: {"reduce": OneOf(_reductions), "state_split": OneOf(_state_splits),
+                          "max_registers": Bound(32, 255)},
     TrainCfg: {"policy": OneOf(_policies), "num_steps_per_env": AT_LEAST_ONE, "max_iterations": AT_LEAST_ONE,
                "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": NOISE_STD},
 }
@@ -137,11 +168,17 @@ def validate_configs(env_cfg: EnvCfg, train_cfg: TrainCfg) -> None:
         raise UserError(f"train.ppo.learning_rate must lie in [min_learning_rate, max_learning_rate] = "
                         f"[{ppo.min_learning_rate}, {ppo.max_learning_rate}], got {ppo.learning_rate}")
     # Last, as they may import the model code (seconds): every cheaper error is reported before.
-    for where, value, choice in deferred:
-        names = choice.names()
-        if names is not None and value not in names:
-            raise UserError(f"{where} must be one of {', '.join(names)}; got {_show(value)}")
-    _check_policy_kwargs(train_cfg)
+    _check_choices(deferred)
+    _check_model(train_cfg)
+
+
+def validate_model(train_cfg: TrainCfg) -> None:
+    """:func:`validate_configs` for ``train.model`` alone (with ``train.policy``): a model config read from a saved
+    run. Raises :class:`UserError` (one line) for the first invalid field."""
+    deferred: list[tuple[str, Any, OneOf]] = []
+    _walk(train_cfg.model, "train.model", deferred)
+    _check_choices(deferred)
+    _check_model(train_cfg)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -274,28 +311,26 @@ def _check_cross(env: EnvCfg) -> None:
             raise UserError(f"env.faults.overflow_envs must be env ids < num_envs ({env.num_envs}), got {bad[0]}")
 
 
-def _check_policy_kwargs(train: TrainCfg) -> None:
-    """Every ``train.policy_kwargs`` key must be a constructor argument of the model class."""
-    if not train.policy_kwargs:
-        return
-    from .models import TokenModel
+def _check_choices(deferred: list[tuple[str, Any, OneOf]]) -> None:
+    for where, value, choice in deferred:
+        names = choice.names()
+        if names is not None and value not in names:
+            raise UserError(f"{where} must be one of {', '.join(map(str, names))}; got {_show(value)}")
 
-    params = inspect.signature(TokenModel.__init__).parameters
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return
-    known = [n for n in params if n not in ("self", "obs", "obs_groups", "obs_set", "output_dim")]
-    for key in train.policy_kwargs:
-        if key not in known:
-            raise UserError(f"unknown config field 'train.policy_kwargs.{key}' (model arguments: {', '.join(known)})")
-    from .models.scan import REDUCTIONS, STATE_SPLITS
 
-    reduce = train.policy_kwargs.get("scan_reduce", "tile")
-    if reduce not in REDUCTIONS:
-        raise UserError(f"train.policy_kwargs.scan_reduce must be one of {', '.join(REDUCTIONS)}, got {reduce!r}")
-    split = train.policy_kwargs.get("scan_state_split", 1)
-    if split not in STATE_SPLITS:
-        raise UserError(f"train.policy_kwargs.scan_state_split must be one of {STATE_SPLITS}, got {split!r}")
-    regs = train.policy_kwargs.get("scan_max_registers", 0)
-    if not (isinstance(regs, int) and (regs == 0 or 32 <= regs <= 255)):
-        raise UserError(f"train.policy_kwargs.scan_max_registers must be 0 (the compiler's choice) or 32..255, "
-                        f"got {regs!r}")
+def _check_model(train: TrainCfg) -> None:
+    """Rules of ``train.model`` that relate several fields or the policy (after the walk: the types hold)."""
+    from .models import POLICIES
+    from .models.scan import N_STATE
+
+    m = train.model
+    for name in ("proprio_hidden", "head_hidden"):
+        if not getattr(m, name):
+            raise UserError(f"train.model.{name} needs at least one hidden width, got ()")
+    backbone = POLICIES.get(train.policy, {}).get("backbone")
+    if backbone == "transformer" and m.d_model % m.num_heads:
+        raise UserError(f"train.model.d_model must be a multiple of train.model.num_heads ({m.num_heads}) for "
+                        f"--policy {train.policy}, got {m.d_model}")
+    if backbone == "mamba" and m.scan.impl == "fused" and m.d_state != N_STATE:
+        raise UserError(f"train.model.scan.impl 'fused' needs train.model.d_state={N_STATE} (the width its kernels "
+                        f"are compiled for), got {m.d_state}")

@@ -27,6 +27,7 @@ import torch
 import warp as wp
 
 from loco_warp.cli import UserError, make_parser, positive_int, run_main
+from loco_warp.config import to_dict
 from loco_warp.env import resolve_device
 from loco_warp.runner import build_configs, make_env, make_runner
 
@@ -148,7 +149,7 @@ def main() -> None:
     print(json.dumps({
         "task": env_cfg.task, "num_envs": n, "device": name, "policy": train_cfg.policy,
         "shared_trunk": train_cfg.shared_trunk, "mixed_precision": train_cfg.mixed_precision,
-        "policy_kwargs": train_cfg.policy_kwargs, "torch_peak_gib": None if peak_gib is None else round(peak_gib, 2),
+        "model": to_dict(train_cfg.model), "torch_peak_gib": None if peak_gib is None else round(peak_gib, 2),
         **{_KEYS[k]: round(v[0], 1) for k, v in rows.items()},
         "ms_per_call": {k: round(v[1], 3) for k, v in rows.items()},
         "ppo_iteration_share_of_physics_depth": None if share is None else round(share, 4),

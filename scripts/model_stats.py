@@ -30,7 +30,7 @@ from loco_warp.cli import UserError, positive_int, run_main
 from loco_warp.models import POLICIES, SharedValueHead, model_cfgs
 from loco_warp.models.scan import REDUCTIONS, STATE_SPLITS
 from loco_warp.runner import configure_torch
-from loco_warp.train_cfg import TrainCfg, to_rsl_rl
+from loco_warp.train_cfg import SCAN_IMPLS, ExperimentalScanCfg, ModelCfg, ScanCfg, TrainCfg, to_rsl_rl
 
 
 def _obs(n, device, t=None):
@@ -39,27 +39,16 @@ def _obs(n, device, t=None):
                        "depth": torch.rand(*lead, 4, 64, 64, device=device)}, batch_size=list(lead), device=device)
 
 
-def _build(policy, tokens, n, device, scan_impl="auto", shared=True, amp=False, checkpoint_layers=False,
-           scan_block=256, scan_chunk=16, scan_fast_math=False, scan_reduce="tile", scan_state_split=1,
-           scan_max_registers=0):
-    kw = {"scan_impl": scan_impl} if scan_impl != "auto" else {}
-    if scan_state_split != 1:
-        kw["scan_state_split"] = scan_state_split
-    if scan_max_registers:
-        kw["scan_max_registers"] = scan_max_registers
-    if scan_reduce != "tile":
-        kw["scan_reduce"] = scan_reduce
-    if scan_fast_math:
-        kw["scan_fast_math"] = True
-    if scan_block != 256:
-        kw["scan_block"] = scan_block
-    if scan_chunk != 16:
-        kw["scan_chunk"] = scan_chunk
-    if amp:
-        kw["mixed_precision"] = True
-    if checkpoint_layers:
-        kw["checkpoint_layers"] = True
-    actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=shared, num_tokens=tokens, **kw)
+def _model_cfg(args) -> ModelCfg:
+    """The ``train.model`` config of the flags (``--scan_*``: ``train.model.scan`` and its experimental levers)."""
+    lever = ExperimentalScanCfg(fast_math=args.scan_fast_math, reduce=args.scan_reduce,
+                                state_split=args.scan_state_split, max_registers=args.scan_max_registers or None)
+    return ModelCfg(num_tokens=args.tokens, checkpoint_layers=args.layer_checkpointing,
+                    scan=ScanCfg(impl=args.scan_impl, block=args.scan_block, chunk=args.scan_chunk, experimental=lever))
+
+
+def _build(policy, model: ModelCfg, n, device, shared=True, amp=False):
+    actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=shared, mixed_precision=amp, **model.kwargs())
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
     obs = _obs(n, device)
     cls, cfg = resolve_class(actor_cfg)
@@ -134,7 +123,7 @@ def main() -> None:
     p.add_argument("--ppo_update", action="store_true", help="time a full rsl-rl PPO update")
     p.add_argument("--mini_batch_size", type=positive_int, default=None, help="samples per PPO mini-batch")
     p.add_argument("--profile", action="store_true", help="print the top CUDA kernels (CPU: operators)")
-    p.add_argument("--scan_impl", default="auto", choices=["auto", "warp", "fused", "chunked", "cpu"],
+    p.add_argument("--scan_impl", default="auto", choices=[i for i in SCAN_IMPLS if i != "reference"],
                    help="selective-scan implementation of the Mamba layers")
     p.add_argument("--scan_block", type=positive_int, default=256,
                    help="channels per block of the fused scan's backward (scan_impl fused)")
@@ -160,9 +149,8 @@ def main() -> None:
     shared = not args.separate
     print(f"model_stats: {args.policy}, {'shared trunk' if shared else 'separate critic'}, {n} envs on {dev}",
           flush=True)
-    actor, critic = _build(args.policy, args.tokens, n, dev, args.scan_impl, shared, args.amp,
-                           args.layer_checkpointing, args.scan_block, args.scan_chunk, args.scan_fast_math,
-                           args.scan_reduce, args.scan_state_split, args.scan_max_registers)
+    model = _model_cfg(args)
+    actor, critic = _build(args.policy, model, n, dev, shared, args.amp)
     name = torch.cuda.get_device_name(dev) if dev.startswith("cuda") else "cpu"
     report = {"policy": args.policy, "shared_trunk": shared, "mixed_precision": args.amp, "tokens": args.tokens,
               "scan_impl": args.scan_impl, "scan_block": args.scan_block, "scan_chunk": args.scan_chunk,
@@ -272,15 +260,15 @@ def _scan_bench(model, n, b, t, dev):
 
 
 def _ppo_update(actor, critic, n, t, dev, args):
-    from rsl_rl.storage import RolloutStorage
-
-    cfg = TrainCfg(policy=args.policy, shared_trunk=not args.separate, mixed_precision=args.amp)
+    cfg = TrainCfg(policy=args.policy, model=_model_cfg(args), shared_trunk=not args.separate,
+                   mixed_precision=args.amp)
     if args.mini_batch_size:
         cfg.ppo.mini_batch_size = args.mini_batch_size
     alg_cfg = dict(to_rsl_rl(cfg, n)["algorithm"])
     alg_class = resolve_class({"class_name": alg_cfg.pop("class_name")})[0]
     obs = _obs(n, dev)
-    storage = RolloutStorage("rl", n, t, obs, [12], dev)
+    storage_class = alg_class.storage_class(actor, alg_cfg.get("packed_trajectories", True))
+    storage = storage_class("rl", n, t, obs, [12], dev)
     alg = alg_class(actor, critic, storage, device=dev, **alg_cfg)
     alg.train_mode()
     g = torch.Generator(device=dev).manual_seed(0)

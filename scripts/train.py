@@ -54,10 +54,10 @@ def main() -> None:
         if saved_policy and saved_policy != train_cfg.policy:
             raise UserError(f"checkpoint '{resume_path}' was trained with --policy {saved_policy}, this run uses "
                             f"--policy {train_cfg.policy}")
-        act, ours = saved_activation(saved), train_cfg.policy_kwargs.get("activation", "elu")
+        act, ours = saved_activation(saved), train_cfg.model.activation
         if act is not None and act != ours:
             raise UserError(f"checkpoint '{resume_path}' was trained with {act} MLPs, this run builds {ours}: "
-                            f"add --set \"train.policy_kwargs={{'activation': '{act}'}}\"")
+                            f"add --set train.model.activation={act}")
 
     existed = bool(args.log_dir) and os.path.isdir(args.log_dir)
     log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)  # never an old run's folder

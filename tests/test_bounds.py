@@ -19,7 +19,7 @@ from conftest import make_env
 
 from loco_warp.cli import TrainingError, UserError
 from loco_warp.runner import build_configs, make_runner
-from loco_warp.train_cfg import PPOCfg, TrainCfg
+from loco_warp.train_cfg import ModelCfg, PPOCfg, TrainCfg
 from loco_warp.validation import CONSTRAINTS, FLOAT32_MAX, NOISE_STD, Bound
 
 TINY = sys.float_info.min
@@ -111,7 +111,7 @@ def _configs(policy: str, assignments: list[str]):
 
 def _train_one_iteration(env, policy: str, assignments: list[str], log_dir=None, **train_fields):
     _, env_cfg, train_cfg = _configs(policy, assignments)
-    train_cfg.policy_kwargs = dict(TINY_MODEL)
+    train_cfg.model = ModelCfg(**TINY_MODEL)
     for k, v in train_fields.items():
         obj = train_cfg
         *parents, name = k.split(".")

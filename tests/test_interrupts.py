@@ -19,6 +19,7 @@ from conftest import make_env
 import loco_warp.checkpoints as checkpoints
 from loco_warp.checkpoints import list_checkpoints, read_checkpoint
 from loco_warp.runner import TrainingInterrupted, build_configs, make_runner
+from loco_warp.train_cfg import ModelCfg
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--task", "thin_obstacle", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
@@ -134,7 +135,7 @@ def bare_env():
 def _runner(env, log_dir):
     _, env_cfg, train_cfg = build_configs(Namespace(task="thin_obstacle", num_envs=4, device="cpu",
                                                     policy="proprio_mlp", set=SMALL[SMALL.index("--set") + 1:]))
-    train_cfg.policy_kwargs = {"proprio_hidden": (32,), "head_hidden": (32,)}
+    train_cfg.model = ModelCfg(proprio_hidden=(32,), head_hidden=(32,))
     env.cfg.steps_per_iteration = env_cfg.steps_per_iteration
     runner, _ = make_runner(env, train_cfg, log_dir=log_dir)
     return runner

@@ -29,8 +29,8 @@ def _ppo(policy="mamba", n=6, t=10, shared=True, **kw):
     c_cls, c_cfg = resolve_class(critic_cfg)
     actor = a_cls(_obs(n), GROUPS, "actor", 12, **a_cfg)
     critic = c_cls(_obs(n), GROUPS, "critic", 1, **c_cfg)
-    storage = RolloutStorage("rl", n, t, _obs(n), [12])
     alg_cls = resolve_class({"class_name": alg})[0]
+    storage = alg_cls.storage_class(actor, kw.get("packed_trajectories", True))("rl", n, t, _obs(n), [12])
     return alg_cls(actor, critic, storage, num_mini_batches=2, num_learning_epochs=1, **kw)
 
 
@@ -221,8 +221,14 @@ def test_adaptive_learning_rate_stays_under_its_ceiling():
         ppo.update()
     assert ppo.learning_rate == 1e-3
     assert all(g["lr"] == 1e-3 for g in ppo.optimizer.param_groups)
+    # The floor: a rate below it (here set by hand, under the fixed schedule) is raised before the next step.
+    ppo.schedule = "fixed"
     ppo.learning_rate = 1e-9
-    assert ppo.learning_rate == 1e-5  # the floor
+    for g in ppo.optimizer.param_groups:
+        g["lr"] = 1e-9
+    _rollout(ppo, 6, 10)
+    ppo.update()
+    assert ppo.learning_rate == 1e-5 and all(g["lr"] == 1e-5 for g in ppo.optimizer.param_groups)
 
 
 def test_mlps_are_elu_and_old_relu_runs_load_as_relu(tmp_path):
@@ -244,18 +250,18 @@ def test_mlps_are_elu_and_old_relu_runs_load_as_relu(tmp_path):
                                                  "rsl_rl": {"actor": {"backbone": "mamba"}}}))
     cfg = TrainCfg()
     find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
-    assert cfg.policy_kwargs["activation"] == "relu"
+    assert cfg.model.activation == "relu"
     (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
                                                  "rsl_rl": {"actor": {"activation": "elu"}}}))
     cfg = TrainCfg()
     find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
-    assert "activation" not in cfg.policy_kwargs
+    assert cfg.model.activation == "elu"
 
 
 def test_init_noise_std_sets_the_initial_action_std():
-    from loco_warp.train_cfg import TrainCfg, to_rsl_rl
+    from loco_warp.train_cfg import ModelCfg, TrainCfg, to_rsl_rl
 
-    actor_cfg = to_rsl_rl(TrainCfg(policy="proprio_mlp", init_noise_std=0.3, policy_kwargs=SMALL), 6)["actor"]
+    actor_cfg = to_rsl_rl(TrainCfg(policy="proprio_mlp", init_noise_std=0.3, model=ModelCfg(**SMALL)), 6)["actor"]
     cls, cfg = resolve_class(actor_cfg)
     actor = cls(_obs(6), GROUPS, "actor", 12, **cfg)
     actor(_obs(6), stochastic_output=True)

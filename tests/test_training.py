@@ -8,7 +8,7 @@ from conftest import make_env
 
 from loco_warp.models import POLICIES
 from loco_warp.runner import make_runner
-from loco_warp.train_cfg import TrainCfg
+from loco_warp.train_cfg import ModelCfg, TrainCfg
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +19,7 @@ def small_env():
 @pytest.mark.parametrize("policy", list(POLICIES))
 def test_policy_trains_two_iterations(small_env, policy, tmp_path):
     cfg = TrainCfg(policy=policy, num_steps_per_env=8, save_interval=1,
-                   policy_kwargs={"d_model": 32, "proprio_hidden": (32,), "head_hidden": (32,)})
+                   model=ModelCfg(d_model=32, proprio_hidden=(32,), head_hidden=(32,)))
     runner, rsl_cfg = make_runner(small_env, cfg, log_dir=str(tmp_path))
     before = {k: v.clone() for k, v in runner.alg.get_policy().state_dict().items()}
     runner.learn(2)
@@ -45,7 +45,7 @@ def test_action_spread_reads_a_blind_policy_as_zero(small_env, tmp_path):
     assert action_spread(SimpleNamespace(distribution_params=None)) is None
     # A real run logs it every iteration, and warns once when the policy goes blind.
     cfg = TrainCfg(policy="proprio_mlp", num_steps_per_env=8, save_interval=1,
-                   policy_kwargs={"proprio_hidden": (32,), "head_hidden": (32,)})
+                   model=ModelCfg(proprio_hidden=(32,), head_hidden=(32,)))
     runner, _ = make_runner(small_env, cfg, log_dir=str(tmp_path))
     seen = []
     runner.iteration_callbacks.append(lambda r, it, ld, sd: seen.append(sd.get("Model/action_spread")))
@@ -70,7 +70,7 @@ def test_padding_waste_counts_the_split_trajectories():
 def test_mixed_precision_trains_through_the_runner(small_env, tmp_path):
     """train.mixed_precision=True reaches the model (bf16 autocast of the trunk) and PPO still trains."""
     cfg = TrainCfg(policy="mamba", num_steps_per_env=8, save_interval=1, mixed_precision=True,
-                   policy_kwargs={"d_model": 32, "proprio_hidden": (32,), "head_hidden": (32,)})
+                   model=ModelCfg(d_model=32, proprio_hidden=(32,), head_hidden=(32,)))
     runner, rsl_cfg = make_runner(small_env, cfg, log_dir=str(tmp_path))
     assert rsl_cfg["actor"]["mixed_precision"] is True and runner.alg.actor.mixed_precision
     before = {k: v.clone() for k, v in runner.alg.get_policy().state_dict().items()}

@@ -44,16 +44,17 @@ def test_default_configs_of_every_task_validate(task):
 def test_valid_edge_values_pass():
     configs("train.ppo.gamma=1.0", "train.ppo.lam=1", "env.obstacles.num_obstacles=0", "env.obstacles.density=(0, 1)",
             "env.sim.dt=1", "env.camera.salt_min=0", "env.camera.salt_max=0", "env.domain_rand.latency=(0.0, 0.0)",
-            "env.faults.state_fraction=1.0", "env.faults.overflow_envs=(0, 63)", "train.policy_kwargs.d_model=64")
+            "env.faults.state_fraction=1.0", "env.faults.overflow_envs=(0, 63)", "train.model.d_model=64",
+            "train.model.scan.experimental.max_registers=32", "train.model.scan.experimental.state_split=4",
+            "train.model.proprio_hidden=[64]", "train.model.num_tokens=256", "train.model.scan.block=1024")
 
 
 @pytest.mark.parametrize("assignment,needles", [
     ("env.no_such_field=3", ["env.no_such_field"]),                     # caught by cli.apply_override
     ("env.rewards.bogus=3", ["env.rewards.bogus", "RewardTerm", "3"]),  # a new dict entry of the wrong kind
-    ("train.policy_kwargs.bogus=3", ["train.policy_kwargs.bogus", "d_model"]),
-    ("train.policy_kwargs.scan_reduce=warp", ["train.policy_kwargs.scan_reduce", "tile, shuffle", "'warp'"]),
-    ("train.policy_kwargs.scan_state_split=3", ["train.policy_kwargs.scan_state_split", "(1, 2, 4)", "3"]),
-    ("train.policy_kwargs.scan_max_registers=300", ["train.policy_kwargs.scan_max_registers", "32..255", "300"]),
+    ("train.model.bogus=3", ["unknown config field 'train.model.bogus'"]),
+    ("train.model.scan.experimental.bogus=3", ["unknown config field 'train.model.scan.experimental.bogus'"]),
+    ("train.policy_kwargs.bogus=3", ["train.policy_kwargs.bogus", "d_model"]),  # the deprecated alias
     ("env.rewards.nosuch.weight=2", ["unknown config field 'env.rewards.nosuch.weight'"]),  # missing dict key
 ])
 def test_unknown_fields(assignment, needles):
@@ -72,6 +73,10 @@ def test_unknown_fields(assignment, needles):
     ("env.terrain.generator=rugged", ["env.terrain.generator", "Callable", "'rugged'"]),
     ("env.camera.enabled=1", ["env.camera.enabled", "True or False"]),  # caught by cli.apply_override
     ("train.ppo.learning_rate=1e999", ["train.ppo.learning_rate", "finite", "inf"]),
+    ("train.model.d_model=64.5", ["train.model.d_model", "int", "64.5"]),
+    ("train.model.proprio_hidden=(32, 'a')", ["train.model.proprio_hidden", "tuple[int, ...]", "'a'"]),
+    ("train.model.scan.experimental.max_registers='many'", ["train.model.scan.experimental.max_registers", "'many'"]),
+    ("train.model.scan.experimental.fast_math=1", ["train.model.scan.experimental.fast_math", "True or False"]),
 ])
 def test_wrong_types(assignment, needles):
     msg = fails(assignment)
@@ -110,6 +115,19 @@ def test_wrong_types(assignment, needles):
     ("env.faults.state_fraction=1.5", ["env.faults.state_fraction", "in [0, 1]"]),
     ("env.faults.kind='zero'", ["env.faults.kind", "nan", "'zero'"]),
     ("env.faults.overflow_envs=(64,)", ["env.faults.overflow_envs", "num_envs (64)", "64"]),
+    ("train.model.d_model=0", ["train.model.d_model", ">= 1", "0"]),
+    ("train.model.num_tokens=48", ["train.model.num_tokens", "32, 64, 256", "48"]),
+    ("train.model.head_hidden=(0,)", ["train.model.head_hidden", ">= 1", "(0,)"]),
+    ("train.model.proprio_hidden=()", ["train.model.proprio_hidden", "at least one", "()"]),
+    ("train.model.activation=tanh", ["train.model.activation", "elu, relu", "'tanh'"]),
+    ("train.model.scan.impl=fast", ["train.model.scan.impl", "auto", "fused", "'fast'"]),
+    ("train.model.scan.block=2048", ["train.model.scan.block", "in [1, 1024]", "2048"]),
+    ("train.model.scan.chunk=0", ["train.model.scan.chunk", ">= 1", "0"]),
+    ("train.model.scan.experimental.reduce=warp", ["train.model.scan.experimental.reduce", "tile, shuffle", "'warp'"]),
+    ("train.model.scan.experimental.state_split=3", ["train.model.scan.experimental.state_split", "1, 2, 4", "3"]),
+    ("train.model.scan.experimental.max_registers=300",
+     ["train.model.scan.experimental.max_registers", "in [32, 255]", "300"]),
+    ("train.policy_kwargs.scan_reduce=warp", ["train.model.scan.experimental.reduce", "'warp'"]),  # alias
 ])
 def test_out_of_range_values(assignment, needles):
     msg = fails(assignment)

@@ -2,8 +2,8 @@
 
 rsl-rl's ``recurrent_mini_batch_generator`` cuts every env's rollout at its episode ends and pads each piece to
 the rollout length T, so a mini-batch of B envs holds B + (episode ends) trajectories of T steps, and it gathers
-the stored hidden states at every piece's start. With short episodes that is much padding: 10-16% of the
-scanned positions in an H100 Mamba run (episodes of 50-180 steps, T = 24), 3-28% in CPU runs (2026-12-15).
+the stored hidden states at every piece's start: with episodes not much longer than T, much of what it scans
+is padding (docs/benchmarking.md#padding-in-recurrent-mini-batches).
 :class:`PackedRolloutStorage` yields the B env rows as they are, ``[T, B]``,
 with ``observations["episode_start"] [T, B]`` (True at a step whose episode began after the previous step of
 this rollout) and the hidden states at the rollout's first step; a model that takes it
@@ -11,6 +11,9 @@ this rollout) and the hidden states at the rollout's first step; a model that ta
 Same samples, same log-probs and values (tests/test_shared_trunk.py), no padding and no host synchronization.
 Only the rollout's first hidden state is read, so only that one is stored (rsl-rl keeps one per step: for the
 shared Mamba trunk at 4096 envs x 24 steps, 3.6 GiB instead of 0.15 GiB).
+
+:meth:`loco_warp.models.LocoPPO.construct_algorithm` builds it in place of rsl-rl's storage (same constructor
+arguments) for recurrent TokenModel actors with ``train.ppo.packed_trajectories``.
 """
 
 from __future__ import annotations

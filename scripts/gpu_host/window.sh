@@ -19,8 +19,8 @@ passed() { ! grep -E "impl=$1 " /tmp/scancheck.txt | grep -q FAIL && grep -qE "i
 # variant: scancheck impl | model_stats flags | train.py --set overrides
 variants=(
   "fused||"
-  "fused_shuffle|--scan_reduce shuffle --scan_fast_math|train.policy_kwargs.scan_reduce=shuffle train.policy_kwargs.scan_fast_math=True"
-  "fused_shuffle_s4_r128|--scan_reduce shuffle --scan_fast_math --scan_state_split 4 --scan_max_registers 128|train.policy_kwargs.scan_reduce=shuffle train.policy_kwargs.scan_fast_math=True train.policy_kwargs.scan_state_split=4 train.policy_kwargs.scan_max_registers=128"
+  "fused_shuffle|--scan_reduce shuffle --scan_fast_math|train.model.scan.experimental.reduce=shuffle train.model.scan.experimental.fast_math=True"
+  "fused_shuffle_s4_r128|--scan_reduce shuffle --scan_fast_math --scan_state_split 4 --scan_max_registers 128|train.model.scan.experimental.reduce=shuffle train.model.scan.experimental.fast_math=True train.model.scan.experimental.state_split=4 train.model.scan.experimental.max_registers=128"
 )
 best_ms=""; best_set=""; default_ms=""
 for v in "${variants[@]}"; do
