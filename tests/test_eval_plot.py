@@ -435,3 +435,33 @@ def test_noise_scale_scales_the_policys_action_std_and_refuses_bad_values():
         StochasticPolicy(NoHead(), noise_scale=0.5)
     _one_line_error(run("evaluate.py", "--noise_scale", "0", "--device", "cpu"), "--noise_scale")
     _one_line_error(run("play.py", "--noise_scale", "-2", "--device", "cpu"), "--noise_scale")
+
+
+def test_bank_keeps_the_newest_checkpoint_and_the_whole_curve_of_a_resumed_run(seeds, tmp_path):
+    _, runs = seeds
+    bank = tmp_path / "pretrained" / "thin_obstacle" / "proprio_mlp"
+    r = run("bank.py", runs[0], "--into", str(bank), "--where", "CPU")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert [os.path.basename(p) for p in glob.glob(str(bank / "model_*.pt"))] == ["model_1.pt"]
+    # resume from the bank folder, then bank the continuation: one checkpoint, two segments, one curve
+    child = tmp_path / "logs" / "child"
+    r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
+            "--policy", "proprio_mlp", "--checkpoint", str(bank), "--log_dir", str(child), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = run("bank.py", str(child), "--into", str(bank), "--where", "CPU, resumed")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert [os.path.basename(p) for p in glob.glob(str(bank / "model_*.pt"))] == ["model_3.pt"]
+    record = json.loads((bank / "record.json").read_text())
+    assert [(e["iteration_from"], e["iteration_to"], e["where"]) for e in record] == [(0, 1, "CPU"),
+                                                                                      (1, 3, "CPU, resumed")]
+    chained = chain_runs([read_run(d) for d in find_runs([str(bank)])])
+    assert len(chained) == 1 and chained[0]["chained"] == [os.path.basename(runs[0]), "child"]
+    steps = chained[0]["curves"]["Episode/return"][0] if "Episode/return" in chained[0]["curves"] else None
+    assert steps is None or (np.diff(steps) > 0).all()
+    # a corrupt source is refused in one line and the bank is left as it was
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "model_9.pt").write_bytes(b"not a checkpoint")
+    (bad / "config.json").write_text((child / "config.json").read_text())
+    _one_line_error(run("bank.py", str(bad), "--into", str(bank), "--where", "CPU"), "model_9.pt")
+    assert [os.path.basename(p) for p in glob.glob(str(bank / "model_*.pt"))] == ["model_3.pt"]
