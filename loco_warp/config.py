@@ -122,9 +122,13 @@ class ObstacleCfg:
     robot pass through (docs/design.md#obstacle-contacts; tests/test_physics.py asserts it)."""
     contact_dampratio: float = 1.0
     """MuJoCo solref damping ratio of robot-obstacle contacts."""
-    contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.95, 0.001, 0.5, 2.0)
-    """MuJoCo solimp (dmin, dmax, width [m], midpoint, power) of robot-obstacle contacts (MuJoCo's default;
-    docs/design.md#obstacle-contacts)."""
+    contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.99, 0.001, 0.5, 2.0)
+    """MuJoCo solimp (dmin, dmax, width [m], midpoint, power) of robot-obstacle contacts; dmax 0.99 (MuJoCo's
+    default 0.95) keeps a held push from pressing in (docs/design.md#solid-obstacles)."""
+    contact_margin: float = 0.01
+    """MuJoCo geom margin of the obstacles [m]: robot-obstacle contacts act from this distance out, so the robot
+    stops that far from the surface and a push held at 4 m/s stays < 1 cm in (docs/design.md#solid-obstacles).
+    > 0 moves box-box pairs (the robot's boxes against obstacles) off MuJoCo's native CCD, which drops margins."""
 
 
 @dataclass(kw_only=True)

@@ -140,8 +140,12 @@ class Simulation:
         # Robot-obstacle contacts take the obstacle's solref/solimp: SolverMuJoCo maps ke/kd to solref
         # exactly (timeconst = 2/kd, dampratio = kd/2/sqrt(ke)), and a dominant solmix makes MuJoCo use the
         # obstacle's values instead of averaging them with the robot geom's (friction stays max()).
+        if oc.contact_margin < 0.0:
+            raise ValueError(f"obstacles.contact_margin must be >= 0, got {oc.contact_margin:g}")
         tc, zeta = oc.contact_timeconst, oc.contact_dampratio
-        obstacle_cfg = newton.ModelBuilder.ShapeConfig(mu=ground_mu, ke=1.0 / (tc * zeta) ** 2, kd=2.0 / tc)
+        obstacle_cfg = newton.ModelBuilder.ShapeConfig(
+            mu=ground_mu, ke=1.0 / (tc * zeta) ** 2, kd=2.0 / tc, margin=oc.contact_margin
+        )
         obstacle_attrs = {"mujoco:geom_solimp": tuple(oc.contact_solimp), "mujoco:geom_solmix": OBSTACLE_SOLMIX}
         for i in range(k):
             tmpl.add_shape_box(
@@ -157,6 +161,11 @@ class Simulation:
         builder.replicate(tmpl, n)
         self.ground_shape = self.terrain.add_to(builder, newton.ModelBuilder.ShapeConfig(mu=ground_mu))
         self.model = model = builder.finalize(device=device)
+        if oc.contact_margin > 0.0:
+            # SolverMuJoCo zeroes every geom margin while MuJoCo's native CCD handles box-box pairs (mujoco_warp
+            # rejects margins there), so box-box pairs go to MuJoCo's primitive box-box test instead. Only the
+            # robot's box geoms against obstacle boxes are such pairs (the ground is a plane or a heightfield).
+            model.mujoco.flag_nativeccd.fill_(False)
 
         shape_world = model.shape_world.numpy()
         per_world = np.arange(self.shapes_per_world)

@@ -1,5 +1,6 @@
 """Physics the policy cannot cheat: applied torques stay within the per-env limit, the energy integral sums the
-substeps, thin walls stay solid, and no obstacle is laid out inside ``clear_radius`` of the spawn point."""
+substeps, thin walls stay solid (also under a held push), and no obstacle is laid out inside ``clear_radius`` of
+the spawn point."""
 
 from __future__ import annotations
 
@@ -91,12 +92,11 @@ def test_no_obstacle_center_inside_clear_radius(wall_env):
     assert moved >= 10
 
 
-def test_thin_wall_stays_solid(wall_env):
-    """Driven into a 3 cm wall (base velocity re-set every control step, joints held): env 0 at 4 m/s, env 1 at
-    2 m/s. No robot shape gets beyond the far face; at 2 m/s the penetration stays below 1 cm."""
-    env, sim, n, dev = wall_env, wall_env.sim, wall_env.num_envs, wall_env.device
-    everyone = torch.ones(n, dtype=torch.bool, device=dev)
-    env._reset_envs(everyone)  # robot at the spawn pose, at rest
+def _place_wall(env) -> None:
+    """Reset every env to the spawn pose at rest, one 3 cm wall WALL_X ahead of it, the other slots parked."""
+    sim, dev = env.sim, env.device
+    everyone = torch.ones(env.num_envs, dtype=torch.bool, device=dev)
+    env._reset_envs(everyone)
     xform, half = (t.clone() for t in sim.obstacle_state())
     xform[..., 2] = PARK_Z - torch.arange(sim.num_obstacles, dtype=torch.float32, device=dev)
     xform[:, 0, :3] = env.origin + torch.tensor([WALL_X, 0.0, 0.5 * WALL_HEIGHT], device=dev)
@@ -104,28 +104,77 @@ def test_thin_wall_stays_solid(wall_env):
     half[:, 0] = torch.tensor([0.5 * WALL_THICK, WALL_HALF_LEN, 0.5 * WALL_HEIGHT], device=dev)
     sim.set_obstacles(everyone, xform, half)
     sim.notify_shapes()
+
+
+def _push_into_wall(env, speed: torch.Tensor, steps: int, stand_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drive each env's robot into the wall of :func:`_place_wall`, joints held at the default pose: its base x
+    velocity re-set to ``speed [N]`` (y velocity to 0) before each of ``steps`` ``sim.step()`` calls. Returns
+    (depth ``[T, N]``: deepest robot surface point past the wall's near face [m], -1 where none lies in front of
+    the wall; robot-obstacle force ``[T, N]`` [N])."""
+    sim, n, dev = env.sim, env.num_envs, env.device
+    _place_wall(env)
     near = env.origin[:, 0] + WALL_X - 0.5 * WALL_THICK  # [N]
     pts, owner = (t.to(dev) for t in _robot_surface_points(sim))
-    speed = torch.tensor([4.0, 2.0], device=dev)
+    order = torch.argsort(owner, stable=True)  # points grouped by body: one small matmul per body
+    chunks = torch.split(pts[order], torch.bincount(owner, minlength=sim.bodies_per_world).tolist())
+    basis = torch.eye(3, device=dev)
+
+    def world_points() -> torch.Tensor:  # [N, P, 3]
+        q = sim.body_q[..., 3:].reshape(-1, 4)
+        rot = torch.stack([quat_rotate(q, basis[i].expand(len(q), 3)) for i in range(3)], -1)
+        rot = rot.view(n, sim.bodies_per_world, 3, 3)
+        return torch.cat([c @ rot[:, b].transpose(1, 2) + sim.body_q[:, b, None, :3]
+                          for b, c in enumerate(chunks) if len(c)], 1)
+
     sim.target_q[:, 7:] = env.default_joint_pos
-    for _ in range(10):  # stand up
+    for _ in range(stand_steps):
         sim.step()
     depth, force = [], []
-    for _ in range(40):
+    for _ in range(steps):
         sim.joint_qd[:, 0] = speed
         sim.joint_qd[:, 1] = 0.0
         sim.step()
-        bq = sim.body_q[:, owner]  # [N, P, 7]
-        p = quat_rotate(bq[..., 3:].reshape(-1, 4), pts.repeat(n, 1)).view(n, -1, 3) + bq[..., :3]
+        p = world_points()
         in_wall = ((p[..., 1] - env.origin[:, None, 1]).abs() < WALL_HALF_LEN) & (p[..., 2] > 0.0) & (
             p[..., 2] < WALL_HEIGHT)
         depth.append(torch.where(in_wall, p[..., 0] - near[:, None], torch.full_like(p[..., 0], -1.0)).amax(1))
         force.append(sim.contact_forces()[0])
-    depth, force = torch.stack(depth), torch.stack(force)  # [T, N]
-    assert bool((force.amax(0) > 100.0).all()) and bool((depth.amax(0) > 0.0).all()), "both robots hit the wall"
     assert bool((torch.isfinite(sim.joint_q)).all())
-    assert depth.max() < WALL_THICK, f"a shape got through the wall: {depth.amax(0).tolist()} m past the near face"
-    assert depth[:, 1].max() < 0.01, f"penetration under steady pushing at 2 m/s: {depth[:, 1].max():.4f} m"
+    return torch.stack(depth), torch.stack(force)
+
+
+def test_thin_wall_stays_solid(wall_env):
+    """Driven into a 3 cm wall (base velocity re-set every control step, joints held): env 0 at 4 m/s, env 1 at
+    2 m/s. Both reach the contact margin; no robot shape gets 1 cm into the wall."""
+    margin = wall_env.cfg.obstacles.contact_margin
+    depth, force = _push_into_wall(wall_env, torch.tensor([4.0, 2.0]), steps=40, stand_steps=10)
+    assert bool((force.amax(0) > 100.0).all()) and bool((depth.amax(0) > -margin - 0.005).all()), "both hit"
+    assert depth.max() < 0.01, f"penetration, re-set every control step: {depth.amax(0).tolist()} m"
+
+
+@pytest.fixture(scope="module")
+def push_env():
+    """2 envs, no randomization or camera, one physics step per ``sim.step()`` (``sim.substeps = 1``)."""
+    return make_env(
+        "thin_obstacle", 2, domain_rand__enabled=False, camera__enabled=False, spawn_yaw_range=0.0,
+        init_joint_noise=0.0, obstacles__num_obstacles=2, obstacles__density=(1.0, 1.0), sim__substeps=1,
+    )
+
+
+def test_thin_wall_stays_solid_under_held_push(push_env):
+    """Base velocity held at 2 and 4 m/s against a 3 cm wall, re-set before every physics step for 1.5 s: no
+    robot shape gets 0.7 cm into the wall (0.43 and 0.13 cm measured; 0.99 and 2.99 cm with contact_margin 0 and
+    MuJoCo's default solimp, docs/design.md#solid-obstacles). Obstacle geoms carry the margin, the others none."""
+    env = push_env
+    oc = env.cfg.obstacles
+    margin = env.sim.solver.mjw_model.geom_margin.numpy()[0]  # [ngeom] of one world (ground, obstacles, robot)
+    assert oc.contact_margin > 0.0 and margin.max() == pytest.approx(oc.contact_margin)
+    assert int((margin > 0.0).sum()) == oc.num_obstacles, "only obstacle geoms carry a margin"
+    steps = round(1.5 / env.cfg.sim.dt)
+    depth, force = _push_into_wall(env, torch.tensor([2.0, 4.0]), steps=steps, stand_steps=40)
+    assert bool((force.amax(0) > 100.0).all()) and bool((depth.amax(0) > -oc.contact_margin - 0.005).all())
+    assert bool((force[steps // 2 :] > 100.0).float().mean(0).gt(0.9).all()), "pushed against it throughout"
+    assert depth.max() < 0.007, f"penetration under a held push at 2, 4 m/s: {depth.amax(0).tolist()} m"
 
 
 @pytest.fixture(scope="module")
