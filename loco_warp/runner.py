@@ -110,7 +110,7 @@ def make_env(env_cfg):
 
 
 def configure_torch() -> None:
-    """TF32 matmuls/convolutions on Ampere+ GPUs (float32 storage, ~3x faster GEMMs; PPO does not notice), and
+    """TF32 matmuls/convolutions on Ampere+ GPUs (float32 storage, faster GEMMs at a precision PPO tolerates), and
     flush-to-zero on the CPU (the scan's decays exp(Delta * A) underflow towards denormals)."""
     import torch
 
@@ -176,8 +176,8 @@ BLIND_SPREAD = 1e-4
 def action_spread(storage) -> float | None:
     """Std across envs of the mean action ``tanh(mu)`` of the last rollout, averaged over steps and joints.
 
-    0 means a constant policy: on an H100 run whose ReLU heads had died it read 0.0000 while rsl-rl's
-    ``mean_policy_std`` looked healthy. None when the storage holds no distribution parameters yet.
+    0 means a constant policy (e.g. dead ReLU heads, docs/design.md#elu-mlps), which rsl-rl's
+    ``mean_policy_std`` does not show. None when the storage holds no distribution parameters yet.
     """
     params = getattr(storage, "distribution_params", None)
     if not params:

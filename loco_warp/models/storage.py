@@ -9,8 +9,8 @@ with ``observations["episode_start"] [T, B]`` (True at a step whose episode bega
 this rollout) and the hidden states at the rollout's first step; a model that takes it
 (:class:`~loco_warp.models.actor_critic.TokenModel`) drops its carried state at those steps inside the scan.
 Same samples, same log-probs and values (tests/test_shared_trunk.py), no padding and no host synchronization.
-Only the rollout's first hidden state is read, so only that one is stored (rsl-rl keeps one per step: for the
-shared Mamba trunk at 4096 envs x 24 steps, 3.6 GiB instead of 0.15 GiB).
+Only the rollout's first hidden state is read, so only that one is stored (rsl-rl keeps one per step: the
+memory figures are in docs/benchmarking.md#where-does-the-updates-time-go).
 
 :meth:`loco_warp.models.LocoPPO.construct_algorithm` builds it in place of rsl-rl's storage (same constructor
 arguments) for recurrent TokenModel actors with ``train.ppo.packed_trajectories``.
