@@ -49,3 +49,23 @@ def assert_one_line_error(r: subprocess.CompletedProcess, *needles: str) -> None
     assert len(lines) == 1, r.stderr[-2000:]
     for n in needles:
         assert n in lines[0], lines[0]
+
+
+def run_script_in_process(name: str, *args: str, capsys) -> tuple[int, str, str]:
+    """Run scripts/<name>'s main() in this process (no interpreter start-up); returns (exit code, stdout, stderr)."""
+    import runpy
+
+    from loco_warp.cli import run_main
+
+    main = runpy.run_path(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", name),
+                          run_name="in_test")["main"]
+    argv, sys.argv = sys.argv, [name, *args]
+    try:
+        run_main(main)
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    finally:
+        sys.argv = argv
+    out = capsys.readouterr()
+    return code, out.out, out.err

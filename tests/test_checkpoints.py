@@ -14,6 +14,7 @@ import time
 import pytest
 import torch
 from conftest import make_env
+from conftest import run_script_in_process as script
 
 from loco_warp.checkpoints import CheckpointError, list_checkpoints, read_checkpoint
 
@@ -55,26 +56,6 @@ def kill9(proc):
     proc.kill()  # SIGKILL: no handler, no cleanup
     proc.wait()
     proc.out.close()
-
-
-def script(name, *args, capsys):
-    """Run scripts/<name>'s main() in this process (no interpreter start-up); returns (exit code, stdout, stderr)."""
-    import runpy
-
-    from loco_warp.cli import run_main
-
-    main = runpy.run_path(os.path.join(ROOT, "scripts", name), run_name="in_test")["main"]
-    argv = sys.argv
-    sys.argv = [name, *args]
-    try:
-        run_main(main)
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    finally:
-        sys.argv = argv
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def one_line(result, expected=2):

@@ -15,6 +15,7 @@ from argparse import Namespace
 
 import pytest
 from conftest import make_env
+from conftest import run_script_in_process as _script
 
 import loco_warp.checkpoints as checkpoints
 from loco_warp.checkpoints import list_checkpoints, read_checkpoint
@@ -25,25 +26,6 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMALL = ["--task", "thin_obstacle", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
          "--set", "env.episode_length=40", "env.camera.enabled=False", "train.num_steps_per_env=4",
          "train.save_interval=1", "train.ppo.num_learning_epochs=1", "train.ppo.min_mini_batches=2"]
-
-
-def _script(name, *args, capsys):
-    """scripts/<name>'s main() in this process; (exit code, stdout, stderr)."""
-    import runpy
-
-    from loco_warp.cli import run_main
-
-    main = runpy.run_path(os.path.join(ROOT, "scripts", name), run_name="in_test")["main"]
-    argv, sys.argv = sys.argv, [name, *args]
-    try:
-        run_main(main)
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    finally:
-        sys.argv = argv
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 class _FullDisk:
