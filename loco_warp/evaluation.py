@@ -296,7 +296,8 @@ def find_runs(paths: Sequence[str]) -> list[str]:
 def read_run(run_dir: str) -> dict:
     """A run's learning curves: ``{"task", "policy", "name", "curves": {tag: (env_steps, seconds, values)}}``.
 
-    The x axes: env-steps = (iteration + 1) * num_envs * num_steps_per_env (from ``config.json``; a resumed run
+    The x axes: env-steps = (iteration + 1) * num_envs * num_steps_per_env (* world_size for a distributed run;
+    from ``config.json``; a resumed run
     counts from its parent's iterations), seconds = wall-clock since this run's tensorboard writer started, plus,
     for a resumed run, the training wall-clock its checkpoint carried (``config.json``'s ``resumed_from``).
     """
@@ -308,7 +309,8 @@ def read_run(run_dir: str) -> dict:
     with open(cfg_path) as f:
         cfg = json.load(f)
     try:
-        per_iteration = int(cfg["env"]["num_envs"]) * int(cfg["rsl_rl"]["num_steps_per_env"])
+        per_iteration = (int(cfg["env"]["num_envs"]) * int(cfg["rsl_rl"]["num_steps_per_env"])
+                         * int((cfg.get("distributed") or {}).get("world_size", 1)))
     except (KeyError, TypeError, ValueError):
         raise ValueError(f"'{cfg_path}' lacks env.num_envs or rsl_rl.num_steps_per_env") from None
     acc = EventAccumulator(run_dir, size_guidance={SCALARS: 0})  # 0: keep every point

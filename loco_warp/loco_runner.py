@@ -21,6 +21,7 @@ from rsl_rl.runners import OnPolicyRunner
 
 from .checkpoints import atomic_save, curriculum_state, list_checkpoints, prune_checkpoints, restore_curriculum
 from .cli import TrainingError, UserError, check_state_dict, load_checkpoint
+from .distributed import check_ranks_in_sync, init_process_group, rank_merging_logger_class, ranks_from_env
 from .runner import (
     BLIND_SPREAD,
     TrainingInterrupted,
@@ -44,6 +45,12 @@ class LocoRunner(OnPolicyRunner):
                  keep_checkpoints: int = 5):
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.keep_checkpoints = keep_checkpoints
+        if self.is_distributed:  # rank 0 logs every rank's episodes; every rank checks it holds rank 0's policy
+            self.logger = rank_merging_logger_class()(
+                log_dir=log_dir, cfg=self.cfg, env_cfg=self.env.cfg, num_envs=self.env.num_envs,
+                is_distributed=True, gpu_world_size=self.gpu_world_size, gpu_global_rank=self.gpu_global_rank,
+                device=self.device)
+            self.iteration_callbacks.append(check_ranks_in_sync)
         self.iteration_callbacks.append(LocoRunner._check_policy_finite)
         self.iteration_callbacks.append(LocoRunner._log_rollout_health)
         self.iteration_callbacks.append(LocoRunner._stop_if_interrupted)
@@ -54,13 +61,30 @@ class LocoRunner(OnPolicyRunner):
         self.wall_clock_offset = 0.0
         self._learn_t0 = time.time()
 
+    def _configure_multi_gpu(self) -> None:
+        """rsl-rl's set-up of a torchrun run (``WORLD_SIZE`` > 1), with the process group's backend chosen by the
+        device: NCCL on CUDA (``cuda:LOCAL_RANK``), gloo on the CPU (rsl-rl hard-codes NCCL); see
+        :mod:`loco_warp.distributed`."""
+        if int(os.getenv("WORLD_SIZE", "1") or 1) <= 1:
+            super()._configure_multi_gpu()
+            return
+        ranks = ranks_from_env(True)
+        self.is_distributed = True
+        self.gpu_world_size, self.gpu_global_rank, self.gpu_local_rank = ranks.world_size, ranks.rank, ranks.local_rank
+        self.cfg["multi_gpu"] = {"global_rank": ranks.rank, "local_rank": ranks.local_rank,
+                                 "world_size": ranks.world_size}
+        if str(self.device).startswith("cuda") and str(self.device) != f"cuda:{ranks.local_rank}":
+            raise UserError(f"rank {ranks.rank} runs on {self.device}, expected cuda:{ranks.local_rank} (LOCAL_RANK)")
+        init_process_group(ranks, str(self.device))
+
     # --- checkpoints -------------------------------------------------------------------------------
     def save(self, path: str, infos: dict | None = None) -> None:
         it = self.current_learning_iteration
         saved = self.alg.save()
         saved["iter"] = it
         saved["infos"] = {**(infos or {}), "curriculum": curriculum_state(self.env),
-                          "wall_clock_s": self.wall_clock_offset + time.time() - self._learn_t0}
+                          "wall_clock_s": self.wall_clock_offset + time.time() - self._learn_t0,
+                          "world_size": self.gpu_world_size}
         try:
             atomic_save(saved, path, iteration=it)  # leaves nothing behind when it fails
         except OSError as e:

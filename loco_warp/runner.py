@@ -214,10 +214,13 @@ def __getattr__(name: str):
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from: dict | None = None) -> None:
+def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from: dict | None = None,
+                    distributed: dict | None = None) -> None:
     """Write ``config.json``: the resolved configs, observation shapes and, for a resumed run, ``resumed_from``
     (``checkpoint`` path, parent ``run`` folder name, ``iteration``, training ``wall_clock_s`` up to it), which
-    lets :func:`~loco_warp.evaluation.chain_runs` draw a run continued over several sessions as one curve."""
+    lets :func:`~loco_warp.evaluation.chain_runs` draw a run continued over several sessions as one curve; for
+    a distributed run ``distributed`` (``world_size``, ``backend``, ``num_envs_per_rank``, ``seed_of_rank_0``:
+    ``env.num_envs`` is per rank, an iteration collects ``world_size`` times as many samples)."""
     obs = env.get_observations()
     data = {
         "task": env_cfg.task,
@@ -230,6 +233,8 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from
     }
     if resumed_from:
         data["resumed_from"] = resumed_from
+    if distributed:
+        data["distributed"] = distributed
     with open(os.path.join(log_dir, "config.json"), "w") as f:
         json.dump(data, f, indent=2)
 

@@ -107,7 +107,8 @@ def bank_run(source: str, bank: str, where: str) -> str:
     start = int(resumed.get("iteration", 0)) if resumed else 0
     wall = float(ckpt.get("infos", {}).get("wall_clock_s", 0.0) or 0.0) if isinstance(ckpt.get("infos"), dict) else 0.0
     parent_wall = float(resumed.get("wall_clock_s", 0.0)) if resumed else 0.0
-    entry = {"segment": segment, "where": where, "num_envs": int(cfg["env"]["num_envs"]),
+    ranks = int((cfg.get("distributed") or {}).get("world_size", 1))  # env.num_envs is per rank
+    entry = {"segment": segment, "where": where, "num_envs": int(cfg["env"]["num_envs"]) * ranks,
              "num_steps_per_env": int(cfg["rsl_rl"]["num_steps_per_env"]),
              "iteration_from": start, "iteration_to": it, "wall_clock_s": max(0.0, wall - parent_wall)}
     _write_record(bank, [*earlier, entry])

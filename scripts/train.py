@@ -1,6 +1,10 @@
 """Train a policy with rsl-rl's PPO on a registered task.
 
     python scripts/train.py --task thin_obstacle --num_envs 64 [--policy mamba] [--max_iterations N]
+    torchrun --nproc_per_node 2 scripts/train.py --task thin_obstacle --num_envs 4096 --distributed
+
+With ``--distributed`` every process (one per GPU) trains ``--num_envs`` envs of its own; rank 0 logs and
+checkpoints (loco_warp/distributed.py).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from loco_warp.cli import (
     run_config_of,
     run_main,
 )
+from loco_warp.distributed import backend_for, init_process_group, rank_device, ranks_from_env
 from loco_warp.runner import (
     TrainingInterrupted,
     build_configs,
@@ -43,9 +48,18 @@ def main() -> None:
     p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder to start from")
     p.add_argument("--keep_checkpoints", type=non_negative_int, default=5, metavar="K",
                    help="keep the newest K checkpoints of the run, delete older ones (0: keep all)")
+    p.add_argument("--distributed", action="store_true",
+                   help="one process per GPU under torchrun; --num_envs is per GPU, rank r seeds seed + r")
     args = p.parse_args()
 
+    ranks = ranks_from_env(args.distributed)
     spec, env_cfg, train_cfg = build_configs(args)
+    if ranks is not None:
+        env_cfg.device = rank_device(ranks, args.device)
+        env_cfg.seed += ranks.rank
+        init_process_group(ranks, env_cfg.device)
+        if not ranks.is_main:  # only rank 0 prints; errors still reach stderr
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of the process)
     resume_path = ckpt = None
     if args.checkpoint or args.resume:  # read and check the checkpoint before building the env
         resume_path, ckpt = find_checkpoint(args.checkpoint, args.log_root, spec.name)
@@ -59,8 +73,10 @@ def main() -> None:
             raise UserError(f"checkpoint '{resume_path}' was trained with {act} MLPs, this run builds {ours}: "
                             f"add --set train.model.activation={act}")
 
+    main_rank = ranks is None or ranks.is_main
     existed = bool(args.log_dir) and os.path.isdir(args.log_dir)
-    log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir)  # never an old run's folder
+    # never an old run's folder; the other ranks of a distributed run write nothing
+    log_dir = new_run_dir(args.log_root, spec.name, args.run_name, args.log_dir) if main_rank else None
     try:
         env = make_env(env_cfg)
         runner, rsl_cfg = make_runner(env, train_cfg, log_dir, args.run_name or "",
@@ -70,7 +86,7 @@ def main() -> None:
             print(f"resumed from {resume_path} (iteration {runner.current_learning_iteration}, "
                   f"env step counter {env.common_step_counter}, mean terrain row {env.tile_row.float().mean():.2f})")
     except BaseException:
-        if not existed and os.path.isdir(log_dir) and not os.listdir(log_dir):
+        if log_dir and not existed and os.path.isdir(log_dir) and not os.listdir(log_dir):
             os.rmdir(log_dir)  # leave no empty run folder behind a refused start
         raise
     resumed_from = None
@@ -79,8 +95,18 @@ def main() -> None:
                         "run": os.path.basename(os.path.dirname(os.path.abspath(resume_path))),
                         "iteration": runner.current_learning_iteration,
                         "wall_clock_s": runner.wall_clock_offset}  # restored by load_into_runner
-    save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg, resumed_from)
-    print(f"task {spec.name} | {env.num_envs} envs on {env.device} | policy {train_cfg.policy} | logs {log_dir}")
+        saved_world = (ckpt.get("infos") or {}).get("world_size", 1) if isinstance(ckpt.get("infos"), dict) else 1
+        world = 1 if ranks is None else ranks.world_size
+        if saved_world != world:
+            print(f"note: {resume_path} was trained by {saved_world} process(es), this run has {world}: "
+                  f"an iteration now collects {world} x {env.num_envs} envs' samples")
+    if main_rank:
+        save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg, resumed_from,
+                        distributed=None if ranks is None else {
+                            "world_size": ranks.world_size, "backend": backend_for(env_cfg.device),
+                            "num_envs_per_rank": env.num_envs, "seed_of_rank_0": env_cfg.seed})
+    where = env.device if ranks is None else f"each of {ranks.world_size} ranks ({backend_for(env_cfg.device)})"
+    print(f"task {spec.name} | {env.num_envs} envs on {where} | policy {train_cfg.policy} | logs {log_dir}")
     try:
         runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
     except TrainingInterrupted as e:  # Ctrl-C: the iteration in progress finished and was saved (see LocoRunner)
