@@ -12,6 +12,15 @@ resets envs on almost every step; the first steps of a benchmark reset none), (5
 epochs and mini-batches over one rollout), (6) a full PPO iteration (rollout of num_steps_per_env steps +
 update), and the iteration's share of the physics + depth ceiling. Prints a table and a JSON line. A
 benchmark, not a test: run it on the machine you want figures for.
+
+Several GPUs (docs/benchmarking.md#several-gpus):
+
+    python scripts/benchmark.py --task thin_obstacle --num_envs 4096 --ranks 1,2,4
+
+times the full PPO iteration with 1 process, then under ``torchrun --nproc_per_node K`` (``train.py
+--distributed``'s set-up: ``--num_envs`` per GPU, gradients all-reduced) for every K of ``--ranks``, one after
+another in this call, and prints env-steps/s per GPU and in all and the scaling efficiency against 1 process.
+With ``--device cpu`` the ranks are CPU processes (gloo).
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ import warp as wp
 
 from loco_warp.cli import UserError, make_parser, positive_int, run_main
 from loco_warp.config import to_dict
+from loco_warp.distributed import init_process_group, rank_device, ranks_from_env
 from loco_warp.env import resolve_device
 from loco_warp.runner import build_configs, make_env, make_runner
 
@@ -64,7 +74,19 @@ def main() -> None:
     p.add_argument("--iterations", type=positive_int, default=None, help="timed PPO iterations (default 2 GPU, 1 CPU)")
     p.add_argument("--skip_ppo", action="store_true", help="skip the PPO-iteration measurement")
     p.add_argument("--profile", action="store_true", help="print the top kernels of one env step + policy")
+    p.add_argument("--ranks", default=None, metavar="K,K,...",
+                   help="scaling over processes: time the PPO iteration with 1 process and under torchrun with K "
+                        "(one per GPU) for each K, e.g. 1,2,4")
+    p.add_argument("--ppo_only", action="store_true", help="time only the PPO iteration (what --ranks runs)")
+    p.add_argument("--distributed", action="store_true", help="one rank of a torchrun benchmark (set by --ranks)")
     args = p.parse_args()
+    if args.ranks is not None:
+        scaling(args)
+        return
+    ranks = ranks_from_env(args.distributed)
+    if ranks is not None:
+        args.ppo_only = True
+        args.device = rank_device(ranks, args.device)
     try:
         on_cpu = resolve_device(args.device) == "cpu"
     except ValueError as e:
@@ -75,6 +97,14 @@ def main() -> None:
     print(f"benchmark: {args.task}, {args.num_envs} envs, {args.steps} steps per measurement, "
           f"{args.iterations} PPO iteration(s); building the env...", flush=True)
     _, env_cfg, train_cfg = build_configs(args)
+    if ranks is not None:
+        env_cfg.seed += ranks.rank
+        init_process_group(ranks, env_cfg.device)
+        if not ranks.is_main:
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of the process)
+    if args.ppo_only:
+        ppo_only(env_cfg, train_cfg, args, ranks)
+        return
     t0 = time.perf_counter()
     env = make_env(env_cfg)
     build_s = time.perf_counter() - t0
@@ -154,6 +184,78 @@ def main() -> None:
         "ms_per_call": {k: round(v[1], 3) for k, v in rows.items()},
         "ppo_iteration_share_of_physics_depth": None if share is None else round(share, 4),
     }))
+
+
+def ppo_only(env_cfg, train_cfg, args, ranks) -> None:
+    """Time ``args.iterations`` PPO iterations (after one warm-up) and print one JSON line: env-steps/s of this
+    process and, for a torchrun rank, of all ranks together (every rank waits for the slowest at the gradient
+    all-reduce, so rank 0's wall-clock is the run's)."""
+    env = make_env(env_cfg)
+    dev, n = env.device, env.num_envs
+    runner, _ = make_runner(env, train_cfg, log_dir=None)
+    world = 1 if ranks is None else ranks.world_size
+    runner.learn(1)  # warm-up: graph capture, allocator, first collectives
+    _sync(dev)
+    t0 = time.perf_counter()
+    runner.learn(args.iterations)
+    _sync(dev)
+    it_s = (time.perf_counter() - t0) / args.iterations
+    per_rank = n * train_cfg.num_steps_per_env / it_s
+    name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
+    print(json.dumps({"task": env_cfg.task, "policy": train_cfg.policy, "device": name, "num_envs_per_rank": n,
+                      "world_size": world, "iteration_s": round(it_s, 4),
+                      "env_steps_per_s_per_rank": round(per_rank, 1),
+                      "env_steps_per_s": round(per_rank * world, 1)}), flush=True)
+
+
+def scaling(args) -> None:
+    """``--ranks``: the PPO iteration with 1 process, then under torchrun for each K, in this one call."""
+    import subprocess
+
+    try:
+        counts = sorted({int(k) for k in args.ranks.split(",")})
+    except ValueError:
+        raise UserError(f"--ranks expects comma-separated process counts, e.g. 1,2,4, got '{args.ranks}'") from None
+    if not counts or counts[0] < 1:
+        raise UserError(f"--ranks counts must be >= 1, got '{args.ranks}'")
+    if args.device != "cpu":
+        have = torch.cuda.device_count()
+        if counts[-1] > have:
+            raise UserError(f"--ranks {args.ranks} needs {counts[-1]} GPUs, this host shows {have}")
+    counts = sorted({1, *counts})
+    script = os.path.abspath(__file__)
+    common = ["--task", args.task, "--policy", args.policy, "--ppo_only"]
+    for flag, value in (("--num_envs", args.num_envs), ("--seed", args.seed), ("--device", args.device),
+                        ("--iterations", args.iterations)):
+        if value is not None:
+            common += [flag, str(value)]
+    for a in args.set or []:
+        common += ["--set", a]
+    env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
+    results = []
+    for k in counts:
+        cmd = ([sys.executable, script, *common] if k == 1 else
+               [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(k), script,
+                *common, "--distributed"])
+        print(f"timing the PPO iteration with {k} process(es)...", flush=True)
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+        if r.returncode != 0 or not lines:
+            tail = (r.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise UserError(f"the {k}-process benchmark failed (exit {r.returncode}): {tail}")
+        results.append(json.loads(lines[-1]))
+    base = results[0]["env_steps_per_s"]
+    print(f"\n{args.task} | {results[0]['num_envs_per_rank']} envs per process | {results[0]['device']} | "
+          f"policy {args.policy}")
+    print(f"{'processes':>9} {'s / iteration':>14} {'env-steps/s per process':>24} {'env-steps/s in all':>19} "
+          f"{'speed-up':>9} {'efficiency':>11}")
+    for r in results:
+        w = r["world_size"]
+        r["speedup"] = round(r["env_steps_per_s"] / base, 3)
+        r["efficiency"] = round(r["speedup"] / w, 3)
+        print(f"{w:>9} {r['iteration_s']:>14.3f} {r['env_steps_per_s_per_rank']:>24,.0f} "
+              f"{r['env_steps_per_s']:>19,.0f} {r['speedup']:>8.2f}x {100 * r['efficiency']:>10.1f}%")
+    print(json.dumps({"scaling": results}))
 
 
 if __name__ == "__main__":

@@ -87,3 +87,20 @@ def test_more_ranks_than_gpus_and_a_foreign_device_are_refused(monkeypatch):
     assert rank_device(Ranks(2, 0, 0), "cuda") == "cuda:0"
     assert rank_device(Ranks(2, 1, 1), "cpu") == "cpu"
     assert (backend_for("cuda:1"), backend_for("cpu")) == ("nccl", "gloo")
+
+
+def test_benchmark_times_the_iteration_per_process_count_on_cpu():
+    r = run_script("benchmark.py", "--device", "cpu", "--num_envs", "4", "--iterations", "1", "--ranks", "2",
+                   timeout=1200)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith('{"scaling"')][-1])["scaling"]
+    assert [x["world_size"] for x in result] == [1, 2]  # 1 process is always the baseline
+    one, two = result
+    assert two["env_steps_per_s"] == pytest.approx(2 * two["env_steps_per_s_per_rank"], rel=1e-3)
+    assert two["efficiency"] == pytest.approx(two["env_steps_per_s"] / one["env_steps_per_s"] / 2, rel=1e-2)
+    assert r.returncode == 0 and "efficiency" in r.stdout
+
+
+def test_benchmark_ranks_must_be_counts():
+    r = run_script("benchmark.py", "--device", "cpu", "--ranks", "1,x")
+    assert_one_line_error(r, "--ranks expects comma-separated process counts")
