@@ -231,7 +231,9 @@ class Simulation:
         self.joint_torque = qfrc[:, self.qd_idx[0] : self.qd_idx[-1] + 1]
         self._torque_sq_wp = wp.zeros(n, dtype=wp.float32, device=device)
         self.torque_sq_integral = wp.to_torch(self._torque_sq_wp)
-        self.overflow = wp.to_torch(self.observables.overflow).view(n)
+        # [:n]: Newton 1.9 appends one entry for the global world (-1), which this model (every body in a world)
+        # leaves zero.
+        self.overflow = wp.to_torch(self.observables.overflow)[:n]
         """Per-world bitmask ``[N]`` (int32) of the last step: capacity overflows, and the solver's iteration-limit
         bits (:data:`SOLVER_LIMIT_BITS`)."""
         self.force_matrix = wp.to_torch(self.contact_sensor.force_matrix).view(n, b, ncol, 3)
