@@ -7,6 +7,7 @@ import copy
 import inspect
 import json
 import os
+import shutil
 from argparse import Namespace
 from types import SimpleNamespace
 
@@ -129,19 +130,24 @@ def test_old_run_configs_map_onto_train_model(tmp_path):
         assert "\n" not in str(e.value) and "config beside checkpoint" in str(e.value) and needle in str(e.value)
 
 
-def test_committed_old_format_run_maps_and_plays():
-    """pretrained/thin_obstacle/mamba was saved with train.policy_kwargs: it loads and plays (play.py only reads
-    the run folder)."""
-    with open(os.path.join(PRETRAINED, "config.json")) as f:
+def test_committed_old_format_run_maps_and_plays(tmp_path):
+    """The first banked segment of pretrained/thin_obstacle/mamba was saved with train.policy_kwargs: the banked
+    checkpoint beside that config loads and plays (play.py only reads the run folder), and so does the bank."""
+    old_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
+    with open(old_cfg) as f:
         saved = json.load(f)
     assert "policy_kwargs" in saved["train"] and "model" not in saved["train"]  # the old format
     assert saved_model(saved) == (ModelCfg(), "train.policy_kwargs")
+    ckpt = sorted(n for n in os.listdir(PRETRAINED) if n.startswith("model_"))[-1]
+    shutil.copy(os.path.join(PRETRAINED, ckpt), tmp_path / ckpt)
+    shutil.copy(old_cfg, tmp_path / "config.json")
     before = sorted(os.listdir(PRETRAINED))
-    r = run_script("play.py", "--checkpoint", os.path.relpath(PRETRAINED, ROOT), "--episodes", "1", "--max_steps",
-                   "30", "--num_envs", "2", "--device", "cpu")
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "playing" in r.stdout and "model_" in r.stdout, r.stdout[-2000:]
-    assert "stopped at --max_steps 30" in r.stdout or "episodes: 1" in r.stdout, r.stdout[-2000:]
+    for run in (str(tmp_path), os.path.relpath(PRETRAINED, ROOT)):
+        r = run_script("play.py", "--checkpoint", run, "--episodes", "1", "--max_steps", "30", "--num_envs", "2",
+                       "--device", "cpu")
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert "playing" in r.stdout and "model_" in r.stdout, r.stdout[-2000:]
+        assert "stopped at --max_steps 30" in r.stdout or "episodes: 1" in r.stdout, r.stdout[-2000:]
     assert sorted(os.listdir(PRETRAINED)) == before
 
 
