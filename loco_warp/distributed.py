@@ -100,6 +100,18 @@ def init_process_group(ranks: Ranks, device: str) -> None:
         dist.init_process_group(backend=backend_for(device), rank=ranks.rank, world_size=ranks.world_size)
 
 
+def setup_rank(ranks: Ranks, env_cfg, device: str | None) -> None:
+    """What a script does first on each rank: put ``env_cfg`` on this rank's device with seed ``seed + rank``, join
+    the process group, and silence stdout on every rank but 0 (errors still reach stderr)."""
+    import sys
+
+    env_cfg.device = rank_device(ranks, device)
+    env_cfg.seed += ranks.rank
+    init_process_group(ranks, env_cfg.device)
+    if not ranks.is_main:
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of the process)
+
+
 def check_ranks_in_sync(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
     """Iteration callback of a distributed run (after the update): every rank must hold rank 0's parameters. Two
     float64 sums of all actor and critic parameters (plain and position-weighted) are gathered from every rank

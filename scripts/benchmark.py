@@ -37,7 +37,7 @@ import warp as wp
 
 from loco_warp.cli import UserError, make_parser, positive_int, run_main
 from loco_warp.config import to_dict
-from loco_warp.distributed import init_process_group, rank_device, ranks_from_env
+from loco_warp.distributed import ranks_from_env, setup_rank
 from loco_warp.env import resolve_device
 from loco_warp.runner import build_configs, make_env, make_runner
 
@@ -86,7 +86,6 @@ def main() -> None:
     ranks = ranks_from_env(args.distributed)
     if ranks is not None:
         args.ppo_only = True
-        args.device = rank_device(ranks, args.device)
     try:
         on_cpu = resolve_device(args.device) == "cpu"
     except ValueError as e:
@@ -98,10 +97,7 @@ def main() -> None:
           f"{args.iterations} PPO iteration(s); building the env...", flush=True)
     _, env_cfg, train_cfg = build_configs(args)
     if ranks is not None:
-        env_cfg.seed += ranks.rank
-        init_process_group(ranks, env_cfg.device)
-        if not ranks.is_main:
-            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of the process)
+        setup_rank(ranks, env_cfg, args.device)
     if args.ppo_only:
         ppo_only(env_cfg, train_cfg, args, ranks)
         return

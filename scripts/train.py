@@ -24,7 +24,7 @@ from loco_warp.cli import (
     run_config_of,
     run_main,
 )
-from loco_warp.distributed import backend_for, init_process_group, rank_device, ranks_from_env
+from loco_warp.distributed import backend_for, ranks_from_env, setup_rank
 from loco_warp.runner import (
     TrainingInterrupted,
     build_configs,
@@ -55,11 +55,7 @@ def main() -> None:
     ranks = ranks_from_env(args.distributed)
     spec, env_cfg, train_cfg = build_configs(args)
     if ranks is not None:
-        env_cfg.device = rank_device(ranks, args.device)
-        env_cfg.seed += ranks.rank
-        init_process_group(ranks, env_cfg.device)
-        if not ranks.is_main:  # only rank 0 prints; errors still reach stderr
-            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 (for the life of the process)
+        setup_rank(ranks, env_cfg, args.device)
     resume_path = ckpt = None
     if args.checkpoint or args.resume:  # read and check the checkpoint before building the env
         resume_path, ckpt = find_checkpoint(args.checkpoint, args.log_root, spec.name)
@@ -95,7 +91,8 @@ def main() -> None:
                         "run": os.path.basename(os.path.dirname(os.path.abspath(resume_path))),
                         "iteration": runner.current_learning_iteration,
                         "wall_clock_s": runner.wall_clock_offset}  # restored by load_into_runner
-        saved_world = (ckpt.get("infos") or {}).get("world_size", 1) if isinstance(ckpt.get("infos"), dict) else 1
+        infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
+        saved_world = infos.get("world_size", 1)
         world = 1 if ranks is None else ranks.world_size
         if saved_world != world:
             print(f"note: {resume_path} was trained by {saved_world} process(es), this run has {world}: "
