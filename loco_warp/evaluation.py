@@ -350,13 +350,14 @@ def chain_runs(runs: Sequence[dict]) -> list[dict]:
     for r in runs:
         if r["name"] in parent_of:
             continue  # drawn as part of its root's chain
-        chain, seen = r, {r["name"]}
+        chain, tip, seen = r, r["name"], {r["name"]}  # tip: the newest segment joined so far
         while True:
-            kids = [k for k, p in parent_of.items() if p == chain["name"] and k not in seen]
+            kids = [k for k, p in parent_of.items() if p == tip and k not in seen]
             if not kids:
                 break
             kid = by_name[kids[0]]
             seen.add(kid["name"])
+            tip = kid["name"]
             cut = (int(kid["resumed_from"].get("iteration", 0)) + 1) * kid["per_iteration"]
             curves = {}
             for tag in set(chain["curves"]) | set(kid["curves"]):

@@ -237,6 +237,19 @@ def test_a_resumed_run_continues_its_parents_curve(tmp_path):
     assert chain_runs([b])[0]["curves"]["Episode/return"][2].tolist() == [104, 105, 106, 107]  # alone
 
 
+def test_a_run_resumed_several_times_is_one_curve(tmp_path):
+    """Each segment resumed from the one before (a -> b -> c -> d): every segment joins, in order."""
+    _fake_run(tmp_path / "a", range(0, 3), 0.0)
+    for parent, name, first, value in (("a", "b", 3, 100.0), ("b", "c", 5, 200.0), ("c", "d", 7, 300.0)):
+        _fake_run(tmp_path / name, range(first, first + 2), value,
+                  {"run": parent, "iteration": first - 1, "wall_clock_s": 10.0 * first, "checkpoint": "x.pt"})
+    runs = chain_runs([read_run(str(tmp_path / n)) for n in ("d", "c", "b", "a")])  # any order
+    assert len(runs) == 1 and runs[0]["chained"] == ["a", "b", "c", "d"]
+    x, _, v = runs[0]["curves"]["Episode/return"]
+    assert (x / 96).tolist() == list(range(1, 10))
+    assert v.tolist() == [0, 1, 2, 103, 104, 205, 206, 307, 308]
+
+
 def test_mean_band_over_curves_with_different_x():
     x, m, s = mean_band([(np.array([0.0, 2.0, 4.0]), np.array([0.0, 2.0, 4.0])),
                          (np.array([1.0, 3.0]), np.array([3.0, 5.0]))])
