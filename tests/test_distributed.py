@@ -96,7 +96,8 @@ def test_benchmark_times_the_iteration_per_process_count_on_cpu():
     result = json.loads([ln for ln in r.stdout.splitlines() if ln.startswith('{"scaling"')][-1])["scaling"]
     assert [x["world_size"] for x in result] == [1, 2]  # 1 process is always the baseline
     one, two = result
-    assert two["env_steps_per_s"] == pytest.approx(2 * two["env_steps_per_s_per_rank"], rel=1e-3)
+    # both figures are printed rounded to 0.1 env-steps/s, so the product may be off by up to 0.1
+    assert two["env_steps_per_s"] == pytest.approx(2 * two["env_steps_per_s_per_rank"], abs=0.1 + 1e-6)
     assert two["efficiency"] == pytest.approx(two["env_steps_per_s"] / one["env_steps_per_s"] / 2, rel=1e-2)
     assert r.returncode == 0 and "efficiency" in r.stdout
 
