@@ -2,8 +2,12 @@
 # usage: bash scripts/gpu_host/finish.sh [EPISODES]   (run from the repository root)
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
-for p in /tmp/runs/*.pid; do [ -e "$p" ] && kill "$(cat "$p")" 2>/dev/null; done
-sleep 3
+# SIGINT, not SIGTERM: train.py then writes a checkpoint of the iteration it is in before it exits
+for p in /tmp/runs/*.pid; do [ -e "$p" ] && kill -INT "$(cat "$p")" 2>/dev/null; done
+for p in /tmp/runs/*.pid; do
+  [ -e "$p" ] || continue
+  for _ in $(seq 180); do kill -0 "$(cat "$p")" 2>/dev/null || break; sleep 1; done
+done
 for d in /tmp/runs/*/; do
   [ -d "$d" ] || continue
   newest=$(newest_ckpt "$d")
