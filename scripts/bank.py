@@ -53,15 +53,29 @@ def _write_record(bank: str, record: list[dict]) -> None:
     os.replace(tmp, os.path.join(bank, "record.json"))
     lines = ["# Banked run", "", "| segment | where | envs | iterations | env-steps | wall-clock |",
              "|---|---|---:|---|---:|---:|"]
-    total_steps = 0
-    for r in record:
-        steps = (r["iteration_to"] - r["iteration_from"]) * r["num_envs"] * r["num_steps_per_env"]
+    total_steps = total_updates = 0
+    for i, r in enumerate(record):
+        n = _updates(r, first=i == 0)
+        steps = n * r["num_envs"] * r["num_steps_per_env"]
         total_steps += steps
+        total_updates += n
         lines.append(f"| {r['segment']} | {r['where']} | {r['num_envs']} | {r['iteration_from']} -> "
-                     f"{r['iteration_to']} | {steps:,} | {r['wall_clock_s'] / 60:.1f} min |")
-    lines += ["", f"In all: {record[-1]['iteration_to'] if record else 0} iterations, {total_steps:,} env-steps.", ""]
+                     f"{r['iteration_to']} ({n}) | {steps:,} | {r['wall_clock_s'] / 60:.1f} min |")
+    lines += ["", "Iterations are checkpoint numbers, with the PPO updates each segment ran in brackets: a fresh run's "
+              "model_N.pt has run N + 1 (0 ... N), a resumed one goes on at the next.", "",
+              f"In all: {total_updates} PPO iterations, {total_steps:,} env-steps.", ""]
     with open(os.path.join(bank, "RECORD.md"), "w") as f:
         f.write("\n".join(lines))
+
+
+def _updates(entry: dict, first: bool) -> int:
+    """PPO updates a segment ran: a fresh run's ``model_N.pt`` holds iterations 0 ... N, a resumed run starts
+    after its parent's checkpoint iteration (rsl-rl's ``learn``). Entries banked before ``updates`` was
+    recorded: the first segment from iteration 0 is taken as fresh."""
+    if "updates" in entry:
+        return int(entry["updates"])
+    fresh = first and entry["iteration_from"] == 0
+    return entry["iteration_to"] - entry["iteration_from"] + int(fresh)
 
 
 def bank_run(source: str, bank: str, where: str) -> str:
@@ -110,7 +124,8 @@ def bank_run(source: str, bank: str, where: str) -> str:
     ranks = int((cfg.get("distributed") or {}).get("world_size", 1))  # env.num_envs is per rank
     entry = {"segment": segment, "where": where, "num_envs": int(cfg["env"]["num_envs"]) * ranks,
              "num_steps_per_env": int(cfg["rsl_rl"]["num_steps_per_env"]),
-             "iteration_from": start, "iteration_to": it, "wall_clock_s": max(0.0, wall - parent_wall)}
+             "iteration_from": start, "iteration_to": it, "updates": it - start + (0 if resumed else 1),
+             "wall_clock_s": max(0.0, wall - parent_wall)}
     _write_record(bank, [*earlier, entry])
     return dest
 

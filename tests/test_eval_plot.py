@@ -467,6 +467,10 @@ def test_bank_keeps_the_newest_checkpoint_and_the_whole_curve_of_a_resumed_run(s
     record = json.loads((bank / "record.json").read_text())
     assert [(e["iteration_from"], e["iteration_to"], e["where"]) for e in record] == [(0, 1, "CPU"),
                                                                                       (1, 3, "CPU, resumed")]
+    # model_1 of the fresh run holds iterations 0 and 1, the resumed run ran 2 and 3: 4 updates of 4 envs
+    steps_per_env = json.loads((child / "config.json").read_text())["rsl_rl"]["num_steps_per_env"]
+    assert [e["updates"] for e in record] == [2, 2]
+    assert f"In all: 4 PPO iterations, {4 * 4 * steps_per_env:,} env-steps." in (bank / "RECORD.md").read_text()
     chained = chain_runs([read_run(d) for d in find_runs([str(bank)])])
     assert len(chained) == 1 and chained[0]["chained"] == [os.path.basename(runs[0]), "child"]
     steps = chained[0]["curves"]["Episode/return"][0] if "Episode/return" in chained[0]["curves"] else None
