@@ -1,0 +1,172 @@
+"""Config factory and reset event of the thin_obstacle_corridor task.
+
+The obstacle layout of the public LocoTransformer code (vision4leg), the code the LocoMamba paper builds on:
+
+* 50 boxes, re-laid at every reset: a 0.46 x 0.46 m footprint, 1.4 m tall, no yaw, centers in x in [2.5, 28.5] m
+  and y in [-3, 3] m from the spawn point, every two centers >= 1 m apart (the reference draws them by 2-D
+  Poisson-disc sampling);
+* two side walls along the whole course, centered at y = +-3.1 m and 0.31 m thick as the reference's: a corridor
+  5.9 m wide between their faces, so the robot cannot walk around the field;
+* the robot spawns at the origin of its env, with the library's spawn (small yaw, joint noise).
+
+The 52 obstacle slots of every world are ``ObstacleCfg`` slots: slots ``0 .. 49`` are the boxes, the last two
+the walls (+y, then -y). The library's obstacle event (``mdp.reset_obstacles``) draws the box sizes from
+``ObstacleCfg`` (all 0.46 x 0.46 x 1.4 m here); the task's event :func:`corridor_layout`, run after it, re-places the
+boxes >= 1 m apart, ``round(density * 50)`` of them active under the density curriculum, and writes the two walls,
+always active.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from loco_warp.config import EnvCfg, EventTerm, ObstacleCfg
+from loco_warp.sim import PARK_Z
+
+NUM_BOXES = 50
+"""Box slots per world (the reference's 50 boxes)."""
+NUM_WALLS = 2
+"""Wall slots per world, the last two obstacle slots: the wall at +y, then the wall at -y."""
+BOX_SIZE = 0.46
+"""Footprint edge of a box [m]: the reference's collision box, ``2 * (1.7 * 0.3 / (2 * sqrt(2)) + 0.05)``."""
+BOX_HEIGHT = 1.4
+"""Box height [m] (the reference's half height 0.7)."""
+MIN_SPACING = 1.0
+"""Smallest distance between two box centers [m] (the reference's Poisson-disc radius)."""
+WALL_Y = 3.1
+"""Distance of the wall centers from the spawn point along y [m]."""
+WALL_THICKNESS = 0.31
+"""Full wall thickness [m]: the reference's collision box, ``2 * (0.3 / (2 * sqrt(2)) + 0.05)``; the corridor is
+``2 * WALL_Y - WALL_THICKNESS`` = 5.89 m wide between the wall faces."""
+WALL_LENGTH = 64.0
+"""Full wall length [m], centered on the spawn point: the walls run from 32 m behind to 32 m ahead of it (the
+reference's run from 15 m behind to 45 m ahead; an episode of 999 steps at 1.6 m/s walks 32 m)."""
+WALL_HEIGHT = 1.4
+"""Wall height [m] (as tall as the boxes; the depth camera sees nothing higher than ~0.5 m within its 3 m range)."""
+FAR = 1.0e6
+"""Coordinate of a point not placed yet [m]: farther from every candidate than any spacing."""
+
+
+def dart_throwing(num_envs: int, num_points: int, x_range: tuple[float, float], y_range: tuple[float, float],
+                  min_dist: float, candidates: int, device, generator: torch.Generator
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Points >= ``min_dist`` apart in the rectangle ``x_range`` x ``y_range`` [m], ``num_points`` per env, by batched
+    sequential dart throwing (random sequential adsorption), all envs at once.
+
+    Point ``i`` of an env is the first of ``candidates`` points drawn uniformly in the rectangle that lies at least
+    ``min_dist`` from the points ``0 .. i-1`` of that env; one loop over the points, each step a torch op over
+    ``[num_envs, candidates, i]``, no loop over envs and no host synchronisation. Every two placed points are
+    >= ``min_dist`` apart by construction. A point none of whose candidates fits is left out (``placed`` False), so
+    the spacing holds whatever the draw and the count is the one thing that can fall short: for 50 points 1 m apart
+    in the 26 x 6 m field of this task at least 24% of the field is still free after 49 points (the least of 512
+    layouts), and 16 candidates per point left out 4e-4 of 1,024,000 points, 32 candidates none; the default
+    64 is for a margin.
+
+    The reference samples by Bridson's Poisson-disc algorithm (it fills the field, ~100 points, and keeps a random
+    50 of them); dart throwing gives the same guarantee (no two centers closer than ``min_dist``) with a loop over
+    the points only.
+
+    Returns ``x [N, P]``, ``y [N, P]`` [m] (meaningless where not placed) and ``placed [N, P]`` (bool).
+    """
+    n, p, m = num_envs, num_points, candidates
+    x = torch.full((n, p), FAR, device=device)
+    y = torch.full((n, p), FAR, device=device)
+    placed = torch.zeros(n, p, dtype=torch.bool, device=device)
+    r2 = min_dist * min_dist
+    for i in range(p):
+        cx = x_range[0] + (x_range[1] - x_range[0]) * torch.rand(n, m, device=device, generator=generator)
+        cy = y_range[0] + (y_range[1] - y_range[0]) * torch.rand(n, m, device=device, generator=generator)
+        if i == 0:
+            free = torch.ones(n, m, dtype=torch.bool, device=device)
+        else:
+            dx = cx[:, :, None] - x[:, None, :i]  # [N, M, i]; points not placed sit at FAR
+            dy = cy[:, :, None] - y[:, None, :i]
+            free = (dx * dx + dy * dy).amin(dim=-1) >= r2
+        first = free.to(torch.uint8).argmax(dim=1, keepdim=True)  # the first free candidate (0 if none)
+        ok = free.any(dim=1)
+        x[:, i] = torch.where(ok, cx.gather(1, first)[:, 0], x[:, i])
+        y[:, i] = torch.where(ok, cy.gather(1, first)[:, 0], y[:, i])
+        placed[:, i] = ok
+    return x, y, placed
+
+
+def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPACING, candidates: int = 64,
+                    wall_y: float = WALL_Y, wall_length: float = WALL_LENGTH, wall_thickness: float = WALL_THICKNESS,
+                    wall_height: float = WALL_HEIGHT) -> None:
+    """Reset event (``EnvCfg.events``), run after the library's ``obstacles`` event: lay out the corridor of the envs
+    in ``env_mask [N]`` (bool); the other envs are left untouched.
+
+    * Boxes, slots ``0 .. K-3`` (K = ``ObstacleCfg.num_obstacles``): the first ``round(env.obstacle_density *
+      (K - 2))`` are active, their centers drawn by :func:`dart_throwing` in ``ObstacleCfg.x_range`` x ``y_range``
+      from the spawn point, every two >= ``min_spacing`` apart [m]; their size and yaw are the ones the library's
+      event drew from ``ObstacleCfg``; they stand on the ground under their center. The other box slots are
+      parked at ``PARK_Z``.
+    * Walls, slots ``K-2`` (+y) and ``K-1`` (-y): always active, axis-aligned boxes ``wall_length`` x
+      ``wall_thickness`` x ``wall_height`` [m] centered ``wall_y`` to either side of the spawn point.
+
+    The walls are centered on the spawn point along x, not ahead of it: the env's "met an obstacle" episode metric
+    looks for the nearest active obstacle whose center lies ahead of the spawn, and a wall counted there would be
+    met by every episode at its start. A contact with a wall counts as a collision (as in the reference) and feeds
+    the ``stuck`` termination like any obstacle contact.
+
+    ``env.obstacle_active`` is True for the active boxes and the walls. The course is static: moving obstacles
+    (``ObstacleCfg.speed`` > 0) are refused, as the library's mover would push the walls into the box field.
+    """
+    oc = env.cfg.obstacles
+    k = env.sim.num_obstacles
+    num_boxes = k - NUM_WALLS
+    if num_boxes < 0:
+        raise ValueError(f"thin_obstacle_corridor: obstacles.num_obstacles must be >= {NUM_WALLS} (the last "
+                         f"{NUM_WALLS} slots are the side walls), got {k}")
+    if oc.speed[1] > 0.0:
+        raise ValueError(f"thin_obstacle_corridor: the course is static, obstacles.speed must be (0, 0), "
+                         f"got {oc.speed}")
+    n, dev = env.num_envs, env.device
+    xform, half = env.sim.obstacle_state()  # [N, K, 7] (pos, quat xyzw), [N, K, 3]: copies
+    ox, oy = env.origin[:, 0:1], env.origin[:, 1:2]  # [N, 1] spawn point [m]
+
+    active = torch.zeros(n, k, dtype=torch.bool, device=dev)
+    n_active = round(env.obstacle_density * num_boxes)
+    if n_active > 0:
+        bx, by, placed = dart_throwing(n, n_active, oc.x_range, oc.y_range, min_spacing, candidates, dev, env.gen)
+        xform[:, :n_active, 0] = torch.where(placed, ox + bx, xform[:, :n_active, 0])
+        xform[:, :n_active, 1] = torch.where(placed, oy + by, xform[:, :n_active, 1])
+        active[:, :n_active] = placed
+
+    side = torch.tensor([1.0, -1.0], device=dev)  # slot K-2 at +y, slot K-1 at -y
+    xform[:, num_boxes:, 0] = ox
+    xform[:, num_boxes:, 1] = oy + wall_y * side
+    xform[:, num_boxes:, 3:] = torch.tensor([0.0, 0.0, 0.0, 1.0], device=dev)  # no yaw
+    half[:, num_boxes:] = torch.tensor([0.5 * wall_length, 0.5 * wall_thickness, 0.5 * wall_height], device=dev)
+    active[:, num_boxes:] = True
+
+    ground = env.terrain.height_at(xform[..., :2].reshape(-1, 2)).view(n, k)
+    xform[..., 2] = torch.where(active, ground + half[..., 2], torch.full_like(ground, PARK_Z))
+    env.sim.set_obstacles(env_mask, xform, half)
+    env.obstacle_active = torch.where(env_mask[:, None], active, env.obstacle_active)
+    env.shapes_changed = True  # the env notifies the solver once after the events
+
+
+def make_env_cfg(play: bool = False) -> EnvCfg:
+    """Flat ground, the LocoTransformer corridor: 50 boxes (0.46 x 0.46 x 1.4 m) >= 1 m apart in x in [2.5, 28.5] m,
+    y in [-3, 3] m from the spawn point, between two side walls at y = +-3.1 m. The box density ramps from 25% to
+    100% of the 50 boxes over 1000 iterations as in thin_obstacle; ``play`` evaluates at full density."""
+    cfg = EnvCfg(
+        task="thin_obstacle_corridor",
+        obstacles=ObstacleCfg(
+            num_obstacles=NUM_BOXES + NUM_WALLS,
+            x_range=(2.5, 28.5),
+            y_range=(-3.0, 3.0),
+            thickness=(BOX_SIZE, BOX_SIZE),
+            wall_length=(BOX_SIZE, BOX_SIZE),
+            height=(BOX_HEIGHT, BOX_HEIGHT),
+            pole_fraction=1.0,  # every slot square, no yaw (the walls are written by corridor_layout)
+            yaw_range=0.0,
+            density=(0.25, 1.0),
+            density_ramp_iterations=1000,
+        ),
+        events={"corridor": EventTerm(func=corridor_layout, params={"min_spacing": MIN_SPACING, "candidates": 64})},
+    )
+    if play:
+        cfg.obstacles.density = (1.0, 1.0)  # evaluate at the full target density
+    return cfg
