@@ -10,10 +10,10 @@ The obstacle layout of the public LocoTransformer code (vision4leg), the code th
 * the robot spawns at the origin of its env, with the library's spawn (small yaw, joint noise).
 
 The 52 obstacle slots of every world are ``ObstacleCfg`` slots: slots ``0 .. 49`` are the boxes, the last two
-the walls (+y, then -y). The library's obstacle event (``mdp.reset_obstacles``) draws the box sizes from
-``ObstacleCfg`` (all 0.46 x 0.46 x 1.4 m here); the task's event :func:`corridor_layout`, run after it, re-places the
-boxes >= 1 m apart, ``round(density * 50)`` of them active under the density curriculum, and writes the two walls,
-always active.
+the walls (+y, then -y). The task's event :func:`corridor_layout` takes the place of the library's ``obstacles``
+event (``mdp.reset_obstacles``, whose uniform layout this one replaces): it draws the box sizes from ``ObstacleCfg``
+(all 0.46 x 0.46 x 1.4 m here), places the boxes >= 1 m apart, ``round(density * 50)`` of them active under the
+density curriculum, and writes the two walls, always active.
 """
 
 from __future__ import annotations
@@ -93,14 +93,14 @@ def dart_throwing(num_envs: int, num_points: int, x_range: tuple[float, float], 
 def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPACING, candidates: int = 64,
                     wall_y: float = WALL_Y, wall_length: float = WALL_LENGTH, wall_thickness: float = WALL_THICKNESS,
                     wall_height: float = WALL_HEIGHT) -> None:
-    """Reset event (``EnvCfg.events``), run after the library's ``obstacles`` event: lay out the corridor of the envs
-    in ``env_mask [N]`` (bool); the other envs are left untouched.
+    """Reset event (``EnvCfg.events["obstacles"]``, in the place of the library's uniform layout): lay out the
+    corridor of the envs in ``env_mask [N]`` (bool); the other envs are left untouched.
 
     * Boxes, slots ``0 .. K-3`` (K = ``ObstacleCfg.num_obstacles``): the first ``round(env.obstacle_density *
       (K - 2))`` are active, their centers drawn by :func:`dart_throwing` in ``ObstacleCfg.x_range`` x ``y_range``
-      from the spawn point, every two >= ``min_spacing`` apart [m]; their size and yaw are the ones the library's
-      event drew from ``ObstacleCfg``; they stand on the ground under their center. The other box slots are
-      parked at ``PARK_Z``.
+      from the spawn point, every two >= ``min_spacing`` apart [m]; square footprints of edge ``ObstacleCfg.thickness``
+      and height ``ObstacleCfg.height`` (uniform in the ranges), no yaw; they stand on the ground under their
+      center. The other box slots are parked at ``PARK_Z``.
     * Walls, slots ``K-2`` (+y) and ``K-1`` (-y): always active, axis-aligned boxes ``wall_length`` x
       ``wall_thickness`` x ``wall_height`` [m] centered ``wall_y`` to either side of the spawn point.
 
@@ -123,6 +123,9 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
                          f"got {oc.speed}")
     n, dev = env.num_envs, env.device
     xform, half = env.sim.obstacle_state()  # [N, K, 7] (pos, quat xyzw), [N, K, 3]: copies
+    edge, height = env.uniform(oc.thickness, n, num_boxes), env.uniform(oc.height, n, num_boxes)
+    half[:, :num_boxes] = 0.5 * torch.stack([edge, edge, height], dim=-1)
+    xform[..., 3:] = torch.tensor([0.0, 0.0, 0.0, 1.0], device=dev)  # no yaw, boxes and walls
     ox, oy = env.origin[:, 0:1], env.origin[:, 1:2]  # [N, 1] spawn point [m]
 
     active = torch.zeros(n, k, dtype=torch.bool, device=dev)
@@ -136,7 +139,6 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
     side = torch.tensor([1.0, -1.0], device=dev)  # slot K-2 at +y, slot K-1 at -y
     xform[:, num_boxes:, 0] = ox
     xform[:, num_boxes:, 1] = oy + wall_y * side
-    xform[:, num_boxes:, 3:] = torch.tensor([0.0, 0.0, 0.0, 1.0], device=dev)  # no yaw
     half[:, num_boxes:] = torch.tensor([0.5 * wall_length, 0.5 * wall_thickness, 0.5 * wall_height], device=dev)
     active[:, num_boxes:] = True
 
@@ -157,15 +159,14 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
             num_obstacles=NUM_BOXES + NUM_WALLS,
             x_range=(2.5, 28.5),
             y_range=(-3.0, 3.0),
-            thickness=(BOX_SIZE, BOX_SIZE),
-            wall_length=(BOX_SIZE, BOX_SIZE),
+            thickness=(BOX_SIZE, BOX_SIZE),  # the boxes' square footprint edge (corridor_layout)
             height=(BOX_HEIGHT, BOX_HEIGHT),
-            pole_fraction=1.0,  # every slot square, no yaw (the walls are written by corridor_layout)
-            yaw_range=0.0,
             density=(0.25, 1.0),
             density_ramp_iterations=1000,
         ),
-        events={"corridor": EventTerm(func=corridor_layout, params={"min_spacing": MIN_SPACING, "candidates": 64})},
+        # in the place of the library's uniform obstacle layout, before domain randomization
+        events={"obstacles": EventTerm(func=corridor_layout,
+                                       params={"min_spacing": MIN_SPACING, "candidates": 64})},
     )
     if play:
         cfg.obstacles.density = (1.0, 1.0)  # evaluate at the full target density
