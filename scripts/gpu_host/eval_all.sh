@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # usage: bash scripts/gpu_host/eval_all.sh [EPISODES] [STOCHASTIC_PATTERN]   (run from the repository root)
-# Like finish.sh's evaluations, but all at once (one evaluate.py per run, side by side): each run's newest
+# Evaluates every run side by side (one evaluate.py per run; finish.sh stops the runs, then calls this): each run's newest
 # checkpoint, EPISODES (256) episodes on 256 envs, seed 0, deterministic; runs whose name matches the shell
 # pattern STOCHASTIC_PATTERN also --stochastic. Results packed into $OUT/eval.tgz. Stop the runs first.
 set -uo pipefail
