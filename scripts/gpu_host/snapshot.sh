@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# usage: bash scripts/gpu_host/snapshot.sh [BANK ...]   (on the CPU machine, from the repository root)
+# Builds .gpusrc, the code a GPU window runs: the committed HEAD (git archive), with only the banks named (e.g.
+# pretrained/thin_obstacle/transformer; none named: no bank) and the kernel cache .gpucache/wcache.tgz (kept from
+# the previous .gpusrc, or taken from ./.gpucache). Then it checks the carry limit: a device call carries the
+# working tree with it, and the tracked banks (pretrained/) plus a 46 MiB wheel part exceed 64 MiB, so it says
+# when pretrained/ must be moved out of the working tree for the calls (and moved back after them).
+set -euo pipefail
+limit=$((64 * 1024 * 1024))
+cache=""
+for c in .gpusrc/.gpucache/wcache.tgz .gpucache/wcache.tgz; do
+  [ -f "$c" ] && { cache=$(mktemp); cp "$c" "$cache"; break; }
+done
+for b in "$@"; do
+  git cat-file -e "HEAD:${b%/}" 2> /dev/null || { echo "snapshot.sh: no bank '$b' in HEAD (commit it first)" >&2; exit 2; }
+done
+rm -rf .gpusrc && mkdir .gpusrc
+git archive HEAD | tar -x -C .gpusrc
+rm -rf .gpusrc/pretrained
+for b in "$@"; do mkdir -p ".gpusrc/$(dirname "$b")" && git archive HEAD "$b" | tar -x -C .gpusrc; done
+if [ -n "$cache" ]; then
+  mkdir -p .gpusrc/.gpucache && mv "$cache" .gpusrc/.gpucache/wcache.tgz
+else
+  echo "snapshot.sh: no kernel cache found (.gpucache/wcache.tgz): the GPU host compiles every kernel" >&2
+fi
+src=$(du -sb .gpusrc | cut -f1)
+tree=$({ git ls-files -z | xargs -0 stat -c %s 2> /dev/null || true; } | awk '{s += $1} END {print s + 0}')
+part=$({ stat -c %s .gpu[0-9]*/part.* 2> /dev/null || true; } | sort -n | tail -1)
+echo "snapshot .gpusrc: $((src / 1048576)) MiB (HEAD $(git rev-parse --short HEAD), banks: ${*:-none})"
+echo "tracked working tree: $((tree / 1048576)) MiB; largest wheel part: $((${part:-0} / 1048576)) MiB"
+if [ "$((tree + src))" -gt "$limit" ] || [ "$((tree + ${part:-0}))" -gt "$limit" ]; then
+  echo "over the 64 MiB carry limit with the working tree: move pretrained/ out of it for the device calls" \
+       "(mv pretrained /tmp/pretrained_hold; back after: mv /tmp/pretrained_hold pretrained)"
+fi
