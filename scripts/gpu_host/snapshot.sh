@@ -7,12 +7,12 @@
 # when pretrained/ must be moved out of the working tree for the calls (and moved back after them).
 set -euo pipefail
 limit=$((64 * 1024 * 1024))
+for b in "$@"; do
+  git cat-file -e "HEAD:${b%/}" 2> /dev/null || { echo "snapshot.sh: no bank '$b' in HEAD (commit it first)" >&2; exit 2; }
+done
 cache=""
 for c in .gpusrc/.gpucache/wcache.tgz .gpucache/wcache.tgz; do
   [ -f "$c" ] && { cache=$(mktemp); cp "$c" "$cache"; break; }
-done
-for b in "$@"; do
-  git cat-file -e "HEAD:${b%/}" 2> /dev/null || { echo "snapshot.sh: no bank '$b' in HEAD (commit it first)" >&2; exit 2; }
 done
 rm -rf .gpusrc && mkdir .gpusrc
 git archive HEAD | tar -x -C .gpusrc

@@ -1,0 +1,81 @@
+"""The GPU host's shell helpers that run on the CPU machine too: snapshot.sh and lib.sh's newest_ckpt."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+GPU_HOST = Path(__file__).resolve().parents[1] / "scripts" / "gpu_host"
+
+pytestmark = pytest.mark.skipif(shutil.which("git") is None or shutil.which("bash") is None,
+                                reason="needs git and bash")
+
+
+def _git(repo: Path, *args: str) -> None:
+    subprocess.run(["git", "-C", str(repo), *args], check=True, capture_output=True)
+
+
+@pytest.fixture
+def repo(tmp_path: Path) -> Path:
+    """A committed repository with code, two banks and a kernel cache from an earlier snapshot."""
+    r = tmp_path / "repo"
+    for rel, text in {"loco_warp/a.py": "x = 1\n", "pretrained/t/mamba/model_9.pt": "m",
+                      "pretrained/t/transformer/model_5.pt": "t"}.items():
+        (r / rel).parent.mkdir(parents=True, exist_ok=True)
+        (r / rel).write_text(text)
+    _git(r, "init", "-q")
+    _git(r, "add", ".")
+    _git(r, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "init")
+    (r / ".gpusrc" / ".gpucache").mkdir(parents=True)
+    (r / ".gpusrc" / ".gpucache" / "wcache.tgz").write_bytes(b"cache")
+    (r / ".gpusrc" / "stale.txt").write_text("from an older snapshot")
+    return r
+
+
+def _snapshot(repo: Path, *banks: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(GPU_HOST / "snapshot.sh"), *banks], cwd=repo, capture_output=True, text=True)
+
+
+def test_snapshot_keeps_named_banks_and_cache_only(repo: Path):
+    (repo / "loco_warp" / "a.py").write_text("x = 2  # not committed\n")
+    r = _snapshot(repo, "pretrained/t/transformer")
+    assert r.returncode == 0, r.stderr
+    src = repo / ".gpusrc"
+    assert (src / "loco_warp" / "a.py").read_text() == "x = 1\n"  # HEAD, not the working tree
+    assert (src / "pretrained" / "t" / "transformer" / "model_5.pt").read_text() == "t"
+    assert not (src / "pretrained" / "t" / "mamba").exists()
+    assert (src / ".gpucache" / "wcache.tgz").read_bytes() == b"cache"
+    assert not (src / "stale.txt").exists()
+    assert "banks: pretrained/t/transformer" in r.stdout
+
+
+def test_snapshot_refuses_a_bank_not_in_head(repo: Path):
+    r = _snapshot(repo, "pretrained/t/proprio_mlp")
+    assert r.returncode == 2
+    assert "no bank 'pretrained/t/proprio_mlp' in HEAD" in r.stderr
+    assert (repo / ".gpusrc" / "stale.txt").exists()  # nothing was touched
+
+
+def test_snapshot_warns_over_the_carry_limit(repo: Path):
+    big = repo / "pretrained" / "t" / "mamba" / "model_10.pt"
+    with open(big, "wb") as f:
+        f.truncate(70 * 1024 * 1024)  # sparse: 70 MiB of tracked banks
+    _git(repo, "add", ".")
+    _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "big")
+    r = _snapshot(repo)
+    assert r.returncode == 0, r.stderr
+    assert "over the 64 MiB carry limit" in r.stdout
+    assert not (repo / ".gpusrc" / "pretrained").exists()
+
+
+def test_newest_ckpt_orders_by_number(tmp_path: Path):
+    run = tmp_path / "run_a_b"
+    run.mkdir()
+    for i in (9, 10, 100, 99):
+        (run / f"model_{i}.pt").write_text("")
+    out = subprocess.run(["bash", "-c", f"source {GPU_HOST / 'lib.sh'} && newest_ckpt {run}/"],
+                         capture_output=True, text=True, check=True).stdout.strip()
+    assert out == f"{run}/model_100.pt"
