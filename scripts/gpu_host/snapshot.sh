@@ -17,7 +17,7 @@ done
 rm -rf .gpusrc && mkdir .gpusrc
 git archive HEAD | tar -x -C .gpusrc
 rm -rf .gpusrc/pretrained
-for b in "$@"; do mkdir -p ".gpusrc/$(dirname "$b")" && git archive HEAD "$b" | tar -x -C .gpusrc; done
+for b in "$@"; do git archive HEAD "$b" | tar -x -C .gpusrc; done
 if [ -n "$cache" ]; then
   mkdir -p .gpusrc/.gpucache && mv "$cache" .gpusrc/.gpucache/wcache.tgz
 else
