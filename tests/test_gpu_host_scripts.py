@@ -1,4 +1,4 @@
-"""The GPU host's shell helpers that run on the CPU machine too: snapshot.sh and lib.sh's newest_ckpt."""
+"""The GPU host's shell helpers that run on the CPU machine too: snapshot.sh, stop.sh and lib.sh's newest_ckpt."""
 
 from __future__ import annotations
 
@@ -79,3 +79,53 @@ def test_newest_ckpt_orders_by_number(tmp_path: Path):
     out = subprocess.run(["bash", "-c", f"source {GPU_HOST / 'lib.sh'} && newest_ckpt {run}/"],
                          capture_output=True, text=True, check=True).stdout.strip()
     assert out == f"{run}/model_100.pt"
+
+
+_RUN = """
+import pathlib, signal, sys, time
+def stop(*_):
+    pathlib.Path(sys.argv[1]).write_text("final checkpoint")
+    sys.exit(0)
+signal.signal(signal.SIGINT, stop)
+pathlib.Path(sys.argv[1] + ".up").write_text("")
+while True:
+    time.sleep(0.05)
+"""
+
+
+def _fake_run(runs: Path, name: str) -> subprocess.Popen:
+    """A stand-in for a training: writes NAME.ckpt when it gets SIGINT, like train.py's final checkpoint."""
+    proc = subprocess.Popen([shutil.which("python") or "python3", "-c", _RUN, str(runs / f"{name}.ckpt")])
+    (runs / f"{name}.pid").write_text(f"{proc.pid}\n")
+    for _ in range(200):
+        if (runs / f"{name}.ckpt.up").exists():
+            break
+        subprocess.run(["sleep", "0.05"])
+    return proc
+
+
+def test_stop_stops_only_the_named_run_and_spares_the_calling_shell(tmp_path: Path):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    a, b = _fake_run(runs, "mamba_e1024"), _fake_run(runs, "mamba_e4096")
+    try:
+        # The calling command line names the run, as a device call's does: pkill -f would kill this shell too.
+        script = f"bash {GPU_HOST / 'stop.sh'} mamba_e1024 && echo after-stop mamba_e1024"
+        out = subprocess.run(["bash", "-c", script], env={"RUNS_DIR": str(runs), "PATH": "/usr/bin:/bin"},
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert "after-stop" in out.stdout
+        assert a.wait(timeout=10) == 0
+        assert (runs / "mamba_e1024.ckpt").read_text() == "final checkpoint"
+        assert b.poll() is None and not (runs / "mamba_e4096.ckpt").exists()
+    finally:
+        for p in (a, b):
+            p.kill()
+            p.wait()
+
+
+def test_stop_refuses_an_unknown_run(tmp_path: Path):
+    out = subprocess.run(["bash", str(GPU_HOST / "stop.sh"), "nope"], env={"RUNS_DIR": str(tmp_path),
+                         "PATH": "/usr/bin:/bin"}, capture_output=True, text=True)
+    assert out.returncode != 0
+    assert "no run nope" in out.stderr

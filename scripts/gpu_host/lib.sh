@@ -3,6 +3,10 @@
 newest_ckpt() {
   ls "$1"model_*.pt 2>/dev/null | sed -E "s/.*model_([0-9]+)\.pt$/\1 &/" | sort -n | tail -1 | cut -d" " -f2-
 }
+# pid_alive PID: the process runs (an exited one its parent has not reaped yet, a zombie, counts as gone).
+pid_alive() {
+  kill -0 "$1" 2>/dev/null && [ "$(sed 's/.*) //' "/proc/$1/stat" 2>/dev/null | cut -d' ' -f1)" != Z ]
+}
 # stop_runs [EXCEPT]: SIGINT every run in /tmp/runs but EXCEPT (each writes a checkpoint of the iteration it is
 # in before it exits, not lost as with SIGTERM), then wait up to 3 min for them to exit.
 stop_runs() {
@@ -10,6 +14,20 @@ stop_runs() {
   for p in /tmp/runs/*.pid; do [ -e "$p" ] && [ "$p" != "/tmp/runs/${1:-}.pid" ] && kill -INT "$(cat "$p")" 2>/dev/null; done
   for p in /tmp/runs/*.pid; do
     [ -e "$p" ] && [ "$p" != "/tmp/runs/${1:-}.pid" ] || continue
-    for _ in $(seq 180); do kill -0 "$(cat "$p")" 2>/dev/null || break; sleep 1; done
+    for _ in $(seq 180); do pid_alive "$(cat "$p")" || break; sleep 1; done
+  done
+}
+# stop_run NAME ...: SIGINT the named runs only (by their pid files in ${RUNS_DIR:-/tmp/runs}), then wait up to
+# 3 min for each to write its final checkpoint and exit. By pid, not `pkill -f NAME`: that pattern also matches
+# the calling shell, whose command line names the run, and kills the call with it.
+stop_run() {
+  local n p dir=${RUNS_DIR:-/tmp/runs}
+  for n in "$@"; do
+    p="$dir/$n.pid"
+    [ -e "$p" ] || { echo "stop_run: no run $n (no $p)" >&2; return 1; }
+    kill -INT "$(cat "$p")" 2>/dev/null
+  done
+  for n in "$@"; do
+    for _ in $(seq 180); do pid_alive "$(cat "$dir/$n.pid")" || break; sleep 1; done
   done
 }
