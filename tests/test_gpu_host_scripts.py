@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -97,10 +98,10 @@ def _fake_run(runs: Path, name: str) -> subprocess.Popen:
     """A stand-in for a training: writes NAME.ckpt when it gets SIGINT, like train.py's final checkpoint."""
     proc = subprocess.Popen([shutil.which("python") or "python3", "-c", _RUN, str(runs / f"{name}.ckpt")])
     (runs / f"{name}.pid").write_text(f"{proc.pid}\n")
-    for _ in range(200):
-        if (runs / f"{name}.ckpt.up").exists():
-            break
-        subprocess.run(["sleep", "0.05"])
+    deadline = time.monotonic() + 60
+    while not (runs / f"{name}.ckpt.up").exists():
+        assert time.monotonic() < deadline, f"the stand-in run {name} did not start"
+        time.sleep(0.05)
     return proc
 
 
