@@ -123,6 +123,15 @@ def _runner(env, log_dir):
     return runner
 
 
+@pytest.fixture
+def default_sigint():
+    """Python's own SIGINT handler for the test, whatever this process inherited: a pytest started in the
+    background (``cmd &`` in a script) has SIGINT ignored, and the runner restores what it found."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _sigint_in_update(runner, iteration: int, times: int):
     """Send ``times`` SIGINTs to this process in the middle of iteration ``iteration``'s PPO update."""
     update, calls = runner.alg.update, []
@@ -138,7 +147,7 @@ def _sigint_in_update(runner, iteration: int, times: int):
     runner.alg.update = interrupted_update
 
 
-def test_sigint_in_process_saves_the_iteration_in_progress_and_restores_the_handler(bare_env, tmp_path):
+def test_sigint_in_process_saves_the_iteration_in_progress_and_restores_the_handler(bare_env, tmp_path, default_sigint):
     runner = _runner(bare_env, str(tmp_path))
     runner.cfg["save_interval"] = 1000  # only iteration 0 and the final one are saved
     _sigint_in_update(runner, iteration=2, times=1)
@@ -151,7 +160,7 @@ def test_sigint_in_process_saves_the_iteration_in_progress_and_restores_the_hand
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
-def test_second_sigint_abandons_the_iteration_without_a_checkpoint(bare_env, tmp_path):
+def test_second_sigint_abandons_the_iteration_without_a_checkpoint(bare_env, tmp_path, default_sigint):
     runner = _runner(bare_env, str(tmp_path))
     _sigint_in_update(runner, iteration=1, times=2)
     with pytest.raises(TrainingInterrupted) as e:
