@@ -7,16 +7,6 @@ newest_ckpt() {
 pid_alive() {
   kill -0 "$1" 2>/dev/null && [ "$(sed 's/.*) //' "/proc/$1/stat" 2>/dev/null | cut -d' ' -f1)" != Z ]
 }
-# stop_runs [EXCEPT]: SIGINT every run in /tmp/runs but EXCEPT (each writes a checkpoint of the iteration it is
-# in before it exits, not lost as with SIGTERM), then wait up to 3 min for them to exit.
-stop_runs() {
-  local p
-  for p in /tmp/runs/*.pid; do [ -e "$p" ] && [ "$p" != "/tmp/runs/${1:-}.pid" ] && kill -INT "$(cat "$p")" 2>/dev/null; done
-  for p in /tmp/runs/*.pid; do
-    [ -e "$p" ] && [ "$p" != "/tmp/runs/${1:-}.pid" ] || continue
-    for _ in $(seq 180); do pid_alive "$(cat "$p")" || break; sleep 1; done
-  done
-}
 # stop_run NAME ...: SIGINT the named runs only (by their pid files in ${RUNS_DIR:-/tmp/runs}), then wait up to
 # 3 min for each to write its final checkpoint and exit. By pid, not `pkill -f NAME`: that pattern also matches
 # the calling shell, whose command line names the run, and kills the call with it.
@@ -30,4 +20,13 @@ stop_run() {
   for n in "$@"; do
     for _ in $(seq 180); do pid_alive "$(cat "$dir/$n.pid")" || break; sleep 1; done
   done
+}
+# stop_runs [EXCEPT]: stop_run every run in ${RUNS_DIR:-/tmp/runs} but EXCEPT (SIGINT: each writes a checkpoint
+# of the iteration it is in before it exits, not lost as with SIGTERM).
+stop_runs() {
+  local p names=()
+  for p in "${RUNS_DIR:-/tmp/runs}"/*.pid; do
+    [ -e "$p" ] && [ "$(basename "$p" .pid)" != "${1:-}" ] && names+=("$(basename "$p" .pid)")
+  done
+  stop_run "${names[@]}"
 }
