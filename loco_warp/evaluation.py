@@ -400,24 +400,33 @@ def mean_band(series: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarr
     return grid, ys.mean(0), ys.std(0)
 
 
+PLOT_AXES = ("env_steps", "wall_clock", "iterations")
+"""The x axes :func:`plot_curves` draws: env-steps, wall-clock, and PPO iterations (env-steps / the run's
+samples per iteration, so runs of different env counts line up by updates; a chained run counts with its first
+segment's env count)."""
+
+
 def plot_curves(groups: dict[str, list[dict]], axis: str, path: str) -> None:
-    """One PNG with a panel per :data:`CURVES` tag against ``axis`` ("env_steps" or "wall_clock")."""
+    """One PNG with a panel per :data:`CURVES` tag against ``axis`` (one of :data:`PLOT_AXES`)."""
+    if axis not in PLOT_AXES:
+        raise ValueError(f"axis '{axis}' is not one of {', '.join(PLOT_AXES)}")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    col = 0 if axis == "env_steps" else 1
+    col = 1 if axis == "wall_clock" else 0
     tmax = max((float(c[1][-1]) for rs in groups.values() for r in rs for c in r["curves"].values()), default=0.0)
     scale, unit = (3600.0, "h") if tmax > 7200 else (60.0, "min") if tmax > 120 else (1.0, "s")
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
     for ax, (tag, title) in zip(axes.flat, CURVES.items(), strict=True):
         for i, (label, runs) in enumerate(groups.items()):
-            series = [(r["curves"][tag][col], r["curves"][tag][2]) for r in runs if tag in r["curves"]]
+            series = [(r["curves"][tag][col] / (r["per_iteration"] if axis == "iterations" else 1.0),
+                       r["curves"][tag][2]) for r in runs if tag in r["curves"]]
             if not series:
                 continue
             x, mean, std = mean_band(series)
-            x = x if axis == "env_steps" else x / scale
+            x = x / scale if axis == "wall_clock" else x
             color = f"C{i % 10}"
             n = len(series)
             ax.plot(x, mean, color=color, marker="." if x.size < 30 else None,
@@ -425,7 +434,7 @@ def plot_curves(groups: dict[str, list[dict]], axis: str, path: str) -> None:
             if n > 1:
                 ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.25, linewidth=0)
         ax.set_title(title)
-        ax.set_xlabel("env-steps" if axis == "env_steps" else f"wall-clock [{unit}]")
+        ax.set_xlabel({"env_steps": "env-steps", "iterations": "PPO iterations"}.get(axis, f"wall-clock [{unit}]"))
         ax.grid(alpha=0.3)
         if ax.get_lines():
             ax.legend(fontsize=7)

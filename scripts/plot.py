@@ -2,10 +2,11 @@
 
     python scripts/plot.py RUN [RUN ...] [--out DIR] [--group policy|run]
 
-Each RUN is a run folder or a folder holding runs (e.g. logs/thin_obstacle). Writes two figures, each with four
+Each RUN is a run folder or a folder holding runs (e.g. logs/thin_obstacle). Writes three figures, each with four
 panels (mean episode return, mean distance [m], mean episode length [steps], fall rate):
-curves_env_steps.png against env-steps ((iteration + 1) x num_envs x num_steps_per_env) and
-curves_wall_clock.png against wall-clock since each run's start. With --group policy (default) runs of the same
+curves_env_steps.png against env-steps ((iteration + 1) x num_envs x num_steps_per_env),
+curves_wall_clock.png against wall-clock since each run's start and curves_iterations.png against PPO
+iterations (runs of different env counts side by side). With --group policy (default) runs of the same
 task and policy (seeds) are drawn as their mean with a +- std band; --group run draws every run on its own.
 A run resumed with train.py --checkpoint from another given run is drawn as that run's continuation (its
 env-steps and training wall-clock go on from the checkpoint). --out defaults to the folder the runs have in
@@ -21,7 +22,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from loco_warp.cli import UserError, _Parser, run_main
-from loco_warp.evaluation import chain_runs, find_runs, group_runs, plot_curves, read_run, unique_paths
+from loco_warp.evaluation import PLOT_AXES, chain_runs, find_runs, group_runs, plot_curves, read_run, unique_paths
 
 
 def main() -> None:
@@ -48,7 +49,7 @@ def main() -> None:
     os.makedirs(out, exist_ok=True)
     for label, rs in groups.items():
         print(f"{label}: {len(rs)} run(s)")
-    for axis in ("env_steps", "wall_clock"):
+    for axis in PLOT_AXES:
         (path,) = unique_paths(out, f"curves_{axis}", [".png"])
         plot_curves(groups, axis, path)
         print(f"wrote {path}")

@@ -382,7 +382,7 @@ def test_plot_writes_curves_for_one_and_for_two_runs(seeds, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "proprio_mlp on thin_obstacle: 2 run(s)" in r.stdout
     for suffix in ("", "_1"):
-        for axis in ("env_steps", "wall_clock"):
+        for axis in ("env_steps", "wall_clock", "iterations"):
             im = np.asarray(Image.open(tmp_path / f"curves_{axis}{suffix}.png").convert("L"))
             assert im.shape[1] > 500 and np.unique(im).size > 10, (axis, suffix)  # not blank
     _one_line_error(run("plot.py", str(tmp_path)), "no tensorboard run")
