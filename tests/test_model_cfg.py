@@ -151,6 +151,21 @@ def test_committed_old_format_run_maps_and_plays(tmp_path):
     assert sorted(os.listdir(PRETRAINED)) == before
 
 
+def test_gpu_trained_bank_plays_on_the_cpu():
+    """The bank trained on a GPU (pretrained/thin_obstacle/mamba_h100_e1024, saved from cuda tensors) loads and
+    plays on a CPU-only machine, and playing leaves the bank as it was."""
+    bank = os.path.join(ROOT, "pretrained", "thin_obstacle", "mamba_h100_e1024")
+    with open(os.path.join(bank, "config.json")) as f:
+        assert json.load(f)["env"]["num_envs"] == 1024  # the GPU run's config, not a CPU one
+    before = {n: os.path.getmtime(os.path.join(bank, n)) for n in os.listdir(bank)}
+    r = run_script("play.py", "--checkpoint", os.path.relpath(bank, ROOT), "--episodes", "1", "--max_steps", "30",
+                   "--num_envs", "2", "--device", "cpu")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "playing" in r.stdout and "model_471.pt" in r.stdout, r.stdout[-2000:]
+    assert "stopped at --max_steps 30" in r.stdout or "episodes: 1" in r.stdout, r.stdout[-2000:]
+    assert {n: os.path.getmtime(os.path.join(bank, n)) for n in os.listdir(bank)} == before
+
+
 # --- rsl-rl's construction hooks ---------------------------------------------------------------------------------
 def _construct(alg_class, policy="mamba", packed=True, n=4, t=3, seed=0):
     train = TrainCfg(policy=policy, model=SMALL)
