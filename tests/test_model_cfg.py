@@ -132,7 +132,8 @@ def test_old_run_configs_map_onto_train_model(tmp_path):
 
 def test_committed_old_format_run_maps_and_plays(tmp_path):
     """The first banked segment of pretrained/thin_obstacle/mamba was saved with train.policy_kwargs: the banked
-    checkpoint beside that config loads and plays (play.py only reads the run folder), and so does the bank."""
+    checkpoint beside that config loads and plays (play.py only reads the run folder), and the bank plays one
+    whole episode."""
     old_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
     with open(old_cfg) as f:
         saved = json.load(f)
@@ -142,12 +143,17 @@ def test_committed_old_format_run_maps_and_plays(tmp_path):
     shutil.copy(os.path.join(PRETRAINED, ckpt), tmp_path / ckpt)
     shutil.copy(old_cfg, tmp_path / "config.json")
     before = sorted(os.listdir(PRETRAINED))
-    for run in (str(tmp_path), os.path.relpath(PRETRAINED, ROOT)):
-        r = run_script("play.py", "--checkpoint", run, "--episodes", "1", "--max_steps", "30", "--num_envs", "2",
-                       "--device", "cpu")
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert "playing" in r.stdout and "model_" in r.stdout, r.stdout[-2000:]
-        assert "stopped at --max_steps 30" in r.stdout or "episodes: 1" in r.stdout, r.stdout[-2000:]
+    r = run_script("play.py", "--checkpoint", str(tmp_path), "--episodes", "1", "--max_steps", "30", "--num_envs",
+                   "2", "--device", "cpu")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "playing" in r.stdout and "model_" in r.stdout, r.stdout[-2000:]
+    assert "stopped at --max_steps 30" in r.stdout or "episodes: 1" in r.stdout, r.stdout[-2000:]
+    # The bank itself plays one whole episode (up to 999 control steps) on the CPU.
+    r = run_script("play.py", "--checkpoint", os.path.relpath(PRETRAINED, ROOT), "--episodes", "1", "--num_envs",
+                   "1", "--device", "cpu")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert f"playing {os.path.relpath(PRETRAINED, ROOT)}/{ckpt}" in r.stdout, r.stdout[-2000:]
+    assert "episodes: 1 (" in r.stdout and "distance:" in r.stdout, r.stdout[-2000:]
     assert sorted(os.listdir(PRETRAINED)) == before
 
 
