@@ -406,23 +406,30 @@ samples per iteration, so runs of different env counts line up by updates; a cha
 segment's env count)."""
 
 
-def plot_curves(groups: dict[str, list[dict]], axis: str, path: str) -> None:
-    """One PNG with a panel per :data:`CURVES` tag against ``axis`` (one of :data:`PLOT_AXES`)."""
+def curve_x(run: dict, tag: str, axis: str) -> np.ndarray:
+    """The x values of ``run``'s curve ``tag`` on ``axis``: env-steps, wall-clock seconds, or PPO iterations
+    (1, 2, ...: env-steps / the run's samples per iteration)."""
     if axis not in PLOT_AXES:
         raise ValueError(f"axis '{axis}' is not one of {', '.join(PLOT_AXES)}")
+    steps, secs, _ = run["curves"][tag]
+    if axis == "wall_clock":
+        return secs
+    return steps / run["per_iteration"] if axis == "iterations" else steps
+
+
+def plot_curves(groups: dict[str, list[dict]], axis: str, path: str) -> None:
+    """One PNG with a panel per :data:`CURVES` tag against ``axis`` (one of :data:`PLOT_AXES`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    col = 1 if axis == "wall_clock" else 0
     tmax = max((float(c[1][-1]) for rs in groups.values() for r in rs for c in r["curves"].values()), default=0.0)
     scale, unit = (3600.0, "h") if tmax > 7200 else (60.0, "min") if tmax > 120 else (1.0, "s")
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), constrained_layout=True)
     for ax, (tag, title) in zip(axes.flat, CURVES.items(), strict=True):
         for i, (label, runs) in enumerate(groups.items()):
-            series = [(r["curves"][tag][col] / (r["per_iteration"] if axis == "iterations" else 1.0),
-                       r["curves"][tag][2]) for r in runs if tag in r["curves"]]
+            series = [(curve_x(r, tag, axis), r["curves"][tag][2]) for r in runs if tag in r["curves"]]
             if not series:
                 continue
             x, mean, std = mean_band(series)

@@ -16,6 +16,7 @@ from loco_warp.evaluation import (
     EpisodeRecorder,
     aggregate,
     chain_runs,
+    curve_x,
     episode_quotas,
     find_runs,
     mean_band,
@@ -235,6 +236,23 @@ def test_a_resumed_run_continues_its_parents_curve(tmp_path):
     assert v.tolist() == [0, 1, 2, 3, 104, 105, 106, 107]  # a's points to iteration 3, then b's
     assert t[4] >= 500.0 and np.all(np.diff(t) >= 0)
     assert chain_runs([b])[0]["curves"]["Episode/return"][2].tolist() == [104, 105, 106, 107]  # alone
+
+
+def test_the_iteration_axis_lines_up_runs_of_different_env_counts(tmp_path):
+    _fake_run(tmp_path / "a", range(0, 4), 0.0)  # 4 envs x 24 steps an iteration
+    _fake_run(tmp_path / "b", range(0, 4), 0.0)
+    cfg_path = tmp_path / "b" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["env"]["num_envs"] = 16
+    cfg_path.write_text(json.dumps(cfg))
+    a, b = (read_run(str(tmp_path / n)) for n in ("a", "b"))
+    tag = "Episode/return"
+    assert curve_x(a, tag, "env_steps").tolist() == [96, 192, 288, 384]
+    assert curve_x(b, tag, "env_steps").tolist() == [384, 768, 1152, 1536]
+    assert curve_x(a, tag, "iterations").tolist() == curve_x(b, tag, "iterations").tolist() == [1, 2, 3, 4]
+    assert np.all(np.diff(curve_x(b, tag, "wall_clock")) >= 0)
+    with pytest.raises(ValueError, match="not one of"):
+        curve_x(a, tag, "minutes")
 
 
 def test_a_run_resumed_several_times_is_one_curve(tmp_path):
