@@ -205,12 +205,13 @@ def test_find_runs_follows_symlinked_run_folders(tmp_path):
         find_runs([str(tmp_path / "cmp" / "empty")])
 
 
-def _fake_run(path, iterations, value, resumed_from=None):
+def _fake_run(path, iterations, value, resumed_from=None, num_envs=4):
     """A run folder with config.json and an event file logging ``Episode/return = value + it`` per iteration."""
     from torch.utils.tensorboard import SummaryWriter
 
     os.makedirs(path)
-    cfg = {"task": "thin_obstacle", "policy": "mamba", "env": {"num_envs": 4}, "rsl_rl": {"num_steps_per_env": 24}}
+    cfg = {"task": "thin_obstacle", "policy": "mamba", "env": {"num_envs": num_envs},
+           "rsl_rl": {"num_steps_per_env": 24}}
     if resumed_from:
         cfg["resumed_from"] = resumed_from
     with open(os.path.join(path, "config.json"), "w") as f:
@@ -240,11 +241,7 @@ def test_a_resumed_run_continues_its_parents_curve(tmp_path):
 
 def test_the_iteration_axis_lines_up_runs_of_different_env_counts(tmp_path):
     _fake_run(tmp_path / "a", range(0, 4), 0.0)  # 4 envs x 24 steps an iteration
-    _fake_run(tmp_path / "b", range(0, 4), 0.0)
-    cfg_path = tmp_path / "b" / "config.json"
-    cfg = json.loads(cfg_path.read_text())
-    cfg["env"]["num_envs"] = 16
-    cfg_path.write_text(json.dumps(cfg))
+    _fake_run(tmp_path / "b", range(0, 4), 0.0, num_envs=16)
     a, b = (read_run(str(tmp_path / n)) for n in ("a", "b"))
     tag = "Episode/return"
     assert curve_x(a, tag, "env_steps").tolist() == [96, 192, 288, 384]
