@@ -23,8 +23,10 @@ from .terrain import Terrain
 
 PARK_Z = -20.0
 """Height of parked (inactive) obstacles [m]; far below any terrain, static, so they never interact."""
-OBSTACLE_SOLMIX = 1.0e6
-"""MuJoCo solmix of obstacle geoms (robot geoms: 1): contact solref/solimp are ~100% the obstacle's."""
+OBSTACLE_PRIORITY = 1
+"""MuJoCo geom priority of obstacle geoms (robot and ground geoms: 0): a robot-obstacle contact takes the obstacle's
+solref, solimp and friction outright, where equal priorities would average solref/solimp and take the larger
+friction (MuJoCo >= 4.1 has no per-geom solmix)."""
 
 SOLVER_LIMIT_BITS = int(mujoco_warp.OverflowType.ITERATIONS | mujoco_warp.OverflowType.LS_ITERATIONS)
 """Bits of the solver's overflow observable that say its Newton iterations or line search hit their iteration
@@ -137,16 +139,16 @@ class Simulation:
         if oc.contact_timeconst < 2.0 * cfg.sim.dt - 1e-9:
             raise ValueError(f"obstacles.contact_timeconst must be >= 2 * sim.dt = {2.0 * cfg.sim.dt:g} s "
                              f"(MuJoCo clamps it there), got {oc.contact_timeconst:g}")
-        # Robot-obstacle contacts take the obstacle's solref/solimp: SolverMuJoCo maps ke/kd to solref
-        # exactly (timeconst = 2/kd, dampratio = kd/2/sqrt(ke)), and a dominant solmix makes MuJoCo use the
-        # obstacle's values instead of averaging them with the robot geom's (friction stays max()).
+        # Robot-obstacle contacts take the obstacle's solref/solimp/friction: SolverMuJoCo maps ke/kd to solref
+        # exactly (timeconst = 2/kd, dampratio = kd/2/sqrt(ke)), and the obstacle's higher geom priority makes
+        # MuJoCo use its values instead of averaging them with the robot geom's.
         if oc.contact_margin < 0.0:
             raise ValueError(f"obstacles.contact_margin must be >= 0, got {oc.contact_margin:g}")
         tc, zeta = oc.contact_timeconst, oc.contact_dampratio
         obstacle_cfg = newton.ModelBuilder.ShapeConfig(
-            mu=ground_mu, ke=1.0 / (tc * zeta) ** 2, kd=2.0 / tc, margin=oc.contact_margin
+            mu=oc.friction, ke=1.0 / (tc * zeta) ** 2, kd=2.0 / tc, margin=oc.contact_margin
         )
-        obstacle_attrs = {"mujoco:geom_solimp": tuple(oc.contact_solimp), "mujoco:geom_solmix": OBSTACLE_SOLMIX}
+        obstacle_attrs = {"mujoco:geom_solimp": tuple(oc.contact_solimp), "mujoco:geom_priority": OBSTACLE_PRIORITY}
         for i in range(k):
             tmpl.add_shape_box(
                 -1,
@@ -189,7 +191,6 @@ class Simulation:
             sensing_bodies="*",
             counterpart_shapes=["obstacle_*", "ground"],
             measure_total=False,
-            request_contact_attributes=False,
         )
         self.pipeline = newton.CollisionPipeline(
             model, rigid_contact_max=self.solver.get_max_contact_count(), soft_contact_max=0
@@ -260,7 +261,7 @@ class Simulation:
         if cc.enabled:
             self.camera = SensorCamera(model, load_textures=False)
             self.camera_rays = SensorCamera.compute_camera_rays_pinhole(
-                cc.width, cc.height, camera_fov=math.radians(robot.camera_vfov_deg), device=device
+                cc.width, cc.height, fov=math.radians(robot.camera_vfov_deg), device=device
             )
             self._depth_wp = self.camera.allocate_image_depth_forward(n, cc.width, cc.height)
             self._clear = SensorCamera.ClearData(clear_depth=cc.max_range)

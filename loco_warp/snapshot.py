@@ -55,7 +55,7 @@ def _third_person(env, folder: str) -> str:
     cam = SensorCamera(sim.model, load_textures=False)
     cam.create_default_light(enable_shadows=False)
     w, h = 320, 240
-    rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=math.radians(60.0), device=env.device)
+    rays = SensorCamera.compute_camera_rays_pinhole(w, h, fov=math.radians(60.0), device=env.device)
     color = cam.allocate_image_color(n, w, h)
     # Camera 2.5 m behind and 1.5 m above each robot, looking at a point 3 m ahead of it.
     base = env.base_pos[:n].detach().cpu().numpy()

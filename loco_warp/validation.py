@@ -126,7 +126,7 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     ObstacleCfg: {"num_obstacles": NON_NEGATIVE, "thickness": POSITIVE, "wall_length": POSITIVE, "height": POSITIVE,
                   "pole_fraction": UNIT, "yaw_range": NON_NEGATIVE, "density": UNIT,
                   "density_ramp_iterations": NON_NEGATIVE, "speed": NON_NEGATIVE, "clear_radius": NON_NEGATIVE,
-                  "contact_timeconst": POSITIVE, "contact_dampratio": POSITIVE},
+                  "contact_timeconst": POSITIVE, "contact_dampratio": POSITIVE, "friction": POSITIVE},
     TerrainCfg: {"num_rows": AT_LEAST_ONE, "num_cols": AT_LEAST_ONE, "tile_length": POSITIVE, "tile_width": POSITIVE,
                  "cell_size": POSITIVE, "max_height": NON_NEGATIVE, "seed": NON_NEGATIVE, "init_max_row": NON_NEGATIVE},
     TerminationCfg: {"max_tilt": POSITIVE, "trunk_contact_force": NON_NEGATIVE, "stuck_steps": AT_LEAST_ONE,

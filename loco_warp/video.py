@@ -117,7 +117,7 @@ class VideoRecorder:
         self.camera = SensorCamera(env.sim.model, load_textures=False)
         self.camera.create_default_light(enable_shadows=False)
         dev = env.device
-        self.rays = SensorCamera.compute_camera_rays_pinhole(w, h, camera_fov=math.radians(CAMERA_FOV_DEG),
+        self.rays = SensorCamera.compute_camera_rays_pinhole(w, h, fov=math.radians(CAMERA_FOV_DEG),
                                                              device=dev)
         self.color = self.camera.allocate_image_color(1, w, h)
         self.world = wp.array([env_id], dtype=wp.int32, device=dev)
