@@ -273,7 +273,7 @@ class EnvCfg:
     seed: int = 0
     """Seed for resets, randomization and noise."""
     episode_length: int = 999
-    """Control steps before a time-out (50 Hz)."""
+    """Control steps before a time-out (the control period is ``sim.dt * sim.substeps``)."""
     sim: SimCfg = field(default_factory=SimCfg)
     """Physics settings."""
     camera: CameraCfg = field(default_factory=CameraCfg)
@@ -300,6 +300,13 @@ class EnvCfg:
     ``domain_rand``); a term of the same name replaces the default's in its place, None removes it."""
     steps_per_iteration: int = 24
     """Control steps per learning iteration (set by the runner; drives the curricula)."""
+    proprio: str = "base"
+    """Proprioceptive set, 31 values per frame x 3 frames (``loco_warp.env.PROPRIO_LAYOUTS``): "base" (base
+    quaternion, base angular velocity, joint angles, last action) or "paper" (the LocoMamba paper's 93-D from the
+    reference code's sensors: roll, pitch, their rates, joint angles, last action, base displacement; no yaw)."""
+    spawn_xy_range: float = 0.0
+    """The robot spawns at the env origin shifted by U(-r, r) in x and in y [m] (the reference code's 1 m);
+    distances are measured from the spawn point, obstacle layouts from the origin."""
     spawn_yaw_range: float = 0.1
     """Initial yaw in [-range, range] [rad]."""
     init_joint_noise: float = 0.05

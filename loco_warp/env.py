@@ -2,10 +2,15 @@
 
 Observation groups (TensorDict, batch ``[N]``):
 
-* ``proprio`` ``[N, 93]`` float32 -- the last 3 control steps, newest first, 31 values each
-  (see :data:`PROPRIO_LAYOUT`)::
+* ``proprio`` ``[N, 93]`` float32 -- the last 3 control steps, newest first, 31 values each, in one of two sets
+  (``EnvCfg.proprio``, :data:`PROPRIO_LAYOUTS`)::
 
-      [ quat_xyzw(4) | base_ang_vel_base_frame(3) rad/s | joint_pos - default(12) rad | action(12) ] x 3
+      "base":  [ quat_xyzw(4) | base_ang_vel_base_frame(3) rad/s | joint_pos - default(12) rad | action(12) ] x 3
+      "paper": [ roll, pitch rad | roll rate, pitch rate rad/s | joint_pos - default(12) rad | action(12)
+                 | base displacement since the last control step / control period, heading frame(3) m/s ] x 3
+
+  "paper" is the LocoMamba paper's 93-D from the reference code's sensors (IMU, motor angles, last action,
+  displacement): nothing in it depends on the base's yaw.
 
 * ``depth`` ``[N, 4, 64, 64]`` float32 in [0, 1] -- forward depth / max range of the 4 most recent frames,
   newest first; no hit and salt-noise pixels read 1.
@@ -36,7 +41,7 @@ from tensordict import TensorDict
 from . import mdp
 from .config import EnvCfg
 from .faults import FaultInjector
-from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
+from .math_utils import quat_rotate, quat_rotate_inverse, roll_pitch_yaw, rotate_yaw_inverse, yaw_quat
 from .robot import RobotCfg
 from .sim import SOLVER_LIMIT_BITS, Simulation
 
@@ -44,8 +49,15 @@ PROPRIO_FRAME = 31
 """Values per proprioceptive frame: quat 4 + angular velocity 3 + joint positions 12 + action 12."""
 PROPRIO_HISTORY = 3
 """Frames in the proprioceptive observation (93 = 3 x 31)."""
-PROPRIO_LAYOUT = {"quat": slice(0, 4), "ang_vel": slice(4, 7), "joint_pos": slice(7, 19), "action": slice(19, 31)}
-"""Slices of one 31-value frame; frame ``i`` (0 = newest) starts at ``31 * i``."""
+PROPRIO_LAYOUTS = {
+    "base": {"quat": slice(0, 4), "ang_vel": slice(4, 7), "joint_pos": slice(7, 19), "action": slice(19, 31)},
+    "paper": {"roll_pitch": slice(0, 2), "roll_pitch_rate": slice(2, 4), "joint_pos": slice(4, 16),
+              "action": slice(16, 28), "displacement": slice(28, 31)},
+}
+"""Slices of one 31-value frame per proprioceptive set (``EnvCfg.proprio``); frame ``i`` (0 = newest) starts at
+``31 * i``."""
+PROPRIO_LAYOUT = PROPRIO_LAYOUTS["base"]
+"""The "base" set's slices."""
 MET_OBSTACLE_MARGIN = 0.3
 """An episode met an obstacle when its progress came this close to the nearest obstacle's front face [m]."""
 
@@ -70,6 +82,8 @@ class LocoEnv(VecEnv):
             raise ValueError(f"num_envs must be a positive integer, got {cfg.num_envs!r}")
         self.cfg = cfg
         self.robot = robot
+        if cfg.proprio not in PROPRIO_LAYOUTS:
+            raise ValueError(f"unknown proprio set '{cfg.proprio}'; available: {', '.join(PROPRIO_LAYOUTS)}")
         self.reward_terms = mdp.reward_terms(cfg.reward_preset, cfg.rewards, cfg.reward_weights)
         """Resolved reward terms: the preset's plus the task's."""
         self.termination_terms = mdp.termination_terms(cfg.terminations)
@@ -105,12 +119,15 @@ class LocoEnv(VecEnv):
         self.depth_hist = torch.ones(n, cc.stack + self.max_delay, cc.height, cc.width, device=dev)
 
         # Per-env episode bookkeeping.
-        self.origin = torch.zeros(n, 3, device=dev)
+        self.origin = torch.zeros(n, 3, device=dev)  # course origin: obstacle layouts, terrain tile [m]
+        self.spawn_pos = torch.zeros(n, 3, device=dev)  # where the episode's base started; distances from here [m]
+        self.prev_base_pos = torch.zeros(n, 3, device=dev)  # base position at the last observation [m]
         self.tile_row = torch.zeros(n, dtype=torch.long, device=dev)
         self.tile_col = torch.zeros(n, dtype=torch.long, device=dev)
         self.episode_sums = {name: torch.zeros(n, device=dev) for name in self.reward_terms}
         self.episode_return = torch.zeros(n, device=dev)
-        self.collisions = torch.zeros(n, device=dev)  # control steps of the episode with obstacle contact
+        self.collisions = torch.zeros(n, device=dev)  # steps of the episode with a collision, the paper's count
+        self.collisions_force = torch.zeros(n, device=dev)  # steps of the episode with obstacle force > threshold
         self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)  # consecutive steps in obstacle contact
         self.contact_start_x = torch.zeros(n, device=dev)  # base x where the current obstacle contact began [m]
         self.obstacle_force = torch.zeros(n, device=dev)  # robot-obstacle contact force of the last step [N]
@@ -232,8 +249,8 @@ class LocoEnv(VecEnv):
 
     @property
     def progress(self) -> torch.Tensor:
-        """Distance walked along +x since the episode start [m]."""
-        return self.base_pos[:, 0] - self.origin[:, 0]
+        """Distance walked along +x since the episode start (from the spawn point) [m]."""
+        return self.base_pos[:, 0] - self.spawn_pos[:, 0]
 
     @property
     def base_height(self) -> torch.Tensor:
@@ -260,11 +277,17 @@ class LocoEnv(VecEnv):
         return bad
 
     def _update_contacts(self) -> None:
-        """Contact bookkeeping of the step: contact forces, the episode's collision count and the stuck tracker
-        (consecutive steps in obstacle contact, base x where the contact began)."""
+        """Contact bookkeeping of the step: contact forces, the episode's two collision counts and the stuck
+        tracker (consecutive steps in obstacle contact, base x where the contact began).
+
+        ``collisions`` is the paper's (the reference code's) count: a control step counts once if, in its last
+        physics step, any robot shape touches an obstacle or any robot shape but a foot touches the ground.
+        ``collisions_force`` counts the steps with a robot-obstacle force above ``terminations.collision_force``."""
         self.obstacle_force, self.trunk_ground_force = self.sim.contact_forces()
+        touch_obstacle, body_on_ground = self.sim.contact_touches()
+        self.collisions += (touch_obstacle | body_on_ground).float()
         in_contact = self.obstacle_force > self.cfg.terminations.collision_force
-        self.collisions += in_contact.float()
+        self.collisions_force += in_contact.float()
         self.contact_steps = torch.where(in_contact, self.contact_steps + 1, torch.zeros_like(self.contact_steps))
         self.contact_start_x = torch.where(self.contact_steps == 1, self.base_pos[:, 0], self.contact_start_x)
 
@@ -318,6 +341,7 @@ class LocoEnv(VecEnv):
         log["return"] = mean(self.episode_return)
         log["distance"] = mean(self.progress)
         log["collisions"] = mean(self.collisions)
+        log["collisions_force"] = mean(self.collisions_force)
         log["length_incl_random_start"] = mean(self.episode_length_buf.float())  # rsl-rl logs the true length
         for name, s in self.episode_sums.items():
             log[f"rew_{name}"] = mean(s)
@@ -335,6 +359,7 @@ class LocoEnv(VecEnv):
             "return": self.episode_return.clone(),
             "distance": self.progress.clone(),
             "collisions": self.collisions.clone(),
+            "collisions_force": self.collisions_force.clone(),
             "length": self.episode_length_buf.clone(),
             "fall": self.term_fall.clone(),
             "stuck": self.term_stuck.clone(),
@@ -347,18 +372,20 @@ class LocoEnv(VecEnv):
             log["terrain_level"] = self.tile_row.float().mean()
 
     def _met_obstacle(self) -> torch.Tensor:
-        """``[N]`` bool: the episode reached an obstacle -- it collided, or the base walked past the front face of
-        the nearest active obstacle ahead of the spawn minus :data:`MET_OBSTACLE_MARGIN` (the paper counts
-        collisions over such episodes). Poses are those at the episode end (exact for static obstacles)."""
-        met = self.collisions > 0
+        """``[N]`` bool: the episode reached an obstacle -- it touched one (force above the collision threshold), or
+        the base walked past the nearest front face ahead of the spawn point of an active obstacle, minus
+        :data:`MET_OBSTACLE_MARGIN` (the paper counts collisions over such episodes). An obstacle whose front face
+        lies behind the spawn point (a side wall along the course) is never the nearest. Poses are those at the
+        episode end (exact for static obstacles)."""
+        met = self.collisions_force > 0
         if self.sim.num_obstacles == 0:
             return met
         xform, half = self.sim.obstacle_state()  # [N, K, 7] (pos, quat xyzw), [N, K, 3]
         qx, qy, qz, qw = xform[..., 3], xform[..., 4], xform[..., 5], xform[..., 6]
         # Half extent of the rotated box along world x: sum_j |R[0, j]| * half_j.
         r0 = torch.stack([1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)], dim=-1)
-        front = xform[..., 0] - (r0.abs() * half).sum(-1) - self.origin[:, None, 0]  # [N, K] rel. to the spawn [m]
-        ahead = self.obstacle_active & (xform[..., 0] > self.origin[:, None, 0])
+        front = xform[..., 0] - (r0.abs() * half).sum(-1) - self.spawn_pos[:, None, 0]  # [N, K] from the spawn [m]
+        ahead = self.obstacle_active & (front > 0.0)
         nearest = torch.where(ahead, front, torch.full_like(front, math.inf)).min(dim=1).values
         return met | (self.progress >= nearest - MET_OBSTACLE_MARGIN)
 
@@ -393,11 +420,18 @@ class LocoEnv(VecEnv):
         origin = torch.cat([xy, ground[:, None]], dim=-1)
         self.origin = torch.where(mask[:, None], origin, self.origin)
 
+        r = self.cfg.spawn_xy_range
+        spawn = self.origin.clone()
+        if r > 0.0:
+            spawn[:, :2] += (torch.rand(n, 2, device=dev, generator=g) * 2 - 1) * r
+            spawn[:, 2] = self.terrain.height_at(spawn[:, :2])
+        self.spawn_pos = torch.where(mask[:, None], spawn, self.spawn_pos)
+
         self.sim.reset_worlds(mask)
         yaw = (torch.rand(n, device=dev, generator=g) * 2 - 1) * self.cfg.spawn_yaw_range
         q = self.sim.default_joint_q.clone()
-        q[:, 0:2] = self.origin[:, 0:2]
-        q[:, 2] = self.origin[:, 2] + self.robot.init_base_height
+        q[:, 0:2] = self.spawn_pos[:, 0:2]
+        q[:, 2] = self.spawn_pos[:, 2] + self.robot.init_base_height
         q[:, 3:7] = yaw_quat(yaw)
         q[:, 7:] += (torch.rand(n, self.num_actions, device=dev, generator=g) * 2 - 1) * self.cfg.init_joint_noise
         m = mask[:, None]
@@ -420,6 +454,7 @@ class LocoEnv(VecEnv):
         for name in self.episode_sums:
             self.episode_sums[name] = torch.where(mask, zero, self.episode_sums[name])
         self.collisions = torch.where(mask, zero, self.collisions)
+        self.collisions_force = torch.where(mask, zero, self.collisions_force)
         self.solver_limit_steps = torch.where(mask, zero, self.solver_limit_steps)
         self.contact_steps = torch.where(mask, torch.zeros_like(self.contact_steps), self.contact_steps)
         self.actions = torch.where(m, torch.zeros_like(self.actions), self.actions)
@@ -454,8 +489,7 @@ class LocoEnv(VecEnv):
         reset = self._reset_mask_pending
         self._reset_mask_pending = torch.zeros(n, dtype=torch.bool, device=dev)
 
-        sensed = torch.cat([self.base_quat, self.base_ang_vel, self.joint_pos - self.default_joint_pos], dim=-1)
-        sensed = torch.nan_to_num(sensed, 0.0, 0.0, 0.0)
+        sensed = torch.nan_to_num(self._sensed(reset), 0.0, 0.0, 0.0)  # [N, 19], the part latency delays
         hist = torch.cat([sensed[:, None], self.sensor_hist[:, :-1]], dim=1)
         self.sensor_hist = torch.where(reset[:, None, None], sensed[:, None].expand_as(hist), hist)
         self.action_hist = torch.cat([self.actions[:, None], self.action_hist[:, :-1]], dim=1)
@@ -482,9 +516,27 @@ class LocoEnv(VecEnv):
 
         ar = torch.arange(n, device=dev)[:, None]
         sens = self.sensor_hist[ar, self.delay[:, None] + torch.arange(PROPRIO_HISTORY, device=dev)[None]]
-        proprio = torch.cat([sens, self.action_hist], dim=-1).reshape(n, PROPRIO_HISTORY * PROPRIO_FRAME)
+        if self.cfg.proprio == "paper":  # [imu 4 | joints 12 | action 12 | displacement 3]
+            frames = torch.cat([sens[..., :16], self.action_hist, sens[..., 16:]], dim=-1)
+        else:  # [quat 4 | angular velocity 3 | joints 12 | action 12]
+            frames = torch.cat([sens, self.action_hist], dim=-1)
+        proprio = frames.reshape(n, PROPRIO_HISTORY * PROPRIO_FRAME)
         depth_obs = self.depth_hist[ar, self.delay[:, None] + torch.arange(cc.stack, device=dev)[None]]
         return TensorDict({"proprio": proprio, "depth": depth_obs}, batch_size=[n], device=dev)
+
+    def _sensed(self, reset: torch.Tensor) -> torch.Tensor:
+        """The sensed (latency-delayed) 19 values of the proprioceptive set at this step, ``[N, 19]``; for "paper"
+        also moves :attr:`prev_base_pos` on (the envs in ``reset [N]`` see a zero displacement)."""
+        joints = self.joint_pos - self.default_joint_pos
+        if self.cfg.proprio == "base":
+            return torch.cat([self.base_quat, self.base_ang_vel, joints], dim=-1)
+        pos = self.base_pos
+        prev = torch.where(reset[:, None], pos, self.prev_base_pos)
+        self.prev_base_pos = pos.clone()
+        roll, pitch, yaw = roll_pitch_yaw(torch.nan_to_num(self.base_quat))
+        rates = self.base_ang_vel[:, :2]  # roll and pitch rates: base-frame x and y angular velocity [rad/s]
+        velocity = rotate_yaw_inverse(yaw, pos - prev) / self.control_dt  # [m/s], heading frame
+        return torch.cat([roll[:, None], pitch[:, None], rates, joints, velocity], dim=-1)
 
     def close(self) -> None:
         pass

@@ -24,3 +24,19 @@ def yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     half = 0.5 * yaw
     z = torch.zeros_like(yaw)
     return torch.stack([z, z, torch.sin(half), torch.cos(half)], dim=-1)
+
+
+def roll_pitch_yaw(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Z-Y-X Euler angles ``(roll, pitch, yaw)``, each ``[N]`` [rad], of unit quaternions ``q [N, 4]`` (xyzw):
+    ``q = yaw about z * pitch about y * roll about x``; roll and pitch do not depend on the yaw."""
+    x, y, z, w = q.unbind(-1)
+    roll = torch.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = torch.asin((2.0 * (w * y - z * x)).clamp(-1.0, 1.0))
+    yaw = torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def rotate_yaw_inverse(yaw: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """World vectors ``v [N, 3]`` expressed in the heading frame of ``yaw [N]`` [rad] (rotated by ``-yaw`` about z)."""
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    return torch.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]], dim=-1)

@@ -178,11 +178,14 @@ def reward_terms(preset: str, extra: dict, weights: dict[str, float] | None = No
 
 # ---------------------------------------------------------------------------------------------------------------
 # Termination terms: ``term(env, **params) -> [N]`` bool
-def base_fallen(env, min_base_height: float, max_tilt: float, trunk_contact_force: float) -> torch.Tensor:
+def base_fallen(env, min_base_height: float, max_tilt: float, trunk_contact_force: float | None) -> torch.Tensor:
     """The base is lower than ``min_base_height`` above the ground under it [m], tilted more than ``max_tilt``
-    from world up [rad], or the trunk touches the ground with more than ``trunk_contact_force`` [N]."""
-    return ((env.base_height < min_base_height) | (env.base_tilt > max_tilt)
-            | (env.trunk_ground_force > trunk_contact_force))
+    from world up [rad], or the trunk touches the ground with more than ``trunk_contact_force`` [N] (None: the
+    trunk's contacts are not looked at)."""
+    fallen = (env.base_height < min_base_height) | (env.base_tilt > max_tilt)
+    if trunk_contact_force is not None:
+        fallen |= env.trunk_ground_force > trunk_contact_force
+    return fallen
 
 
 def stuck_at_obstacle(env, steps: int, distance: float) -> torch.Tensor:
@@ -211,7 +214,7 @@ def default_terminations(tc) -> dict:
     }
 
 
-EPISODE_KEYS = ("done", "return", "distance", "collisions", "length", "nan", "met_obstacle")
+EPISODE_KEYS = ("done", "return", "distance", "collisions", "collisions_force", "length", "nan", "met_obstacle")
 """Keys of ``extras["episodes"]`` that are not termination terms (a term may not take one of these names)."""
 
 

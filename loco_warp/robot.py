@@ -37,6 +37,9 @@ class RobotCfg:
     """Label suffix of the floating base body."""
     foot_bodies: tuple[str, ...] = ()
     """Label suffixes of the bodies carrying the feet (used for gait terms and contact sensing)."""
+    foot_shapes: tuple[str, ...] = ()
+    """Label suffixes of the foot geoms (MJCF geom names): a contact of any other robot geom with the ground counts
+    as a collision in the paper's count (:meth:`loco_warp.sim.Simulation.contact_touches`)."""
     camera_pos: tuple[float, float, float] = (0.2, 0.0, 0.05)
     """Depth-camera position in the base frame [m]."""
     camera_pitch_deg: float = 20.0

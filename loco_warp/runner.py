@@ -248,8 +248,16 @@ def load_into_runner(runner, path: str, ckpt: dict, load_optimizer: bool) -> dic
 
 
 def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
-    """Zero-shot evaluation needs the observation spaces of the training task."""
-    if not run_cfg or "obs_shapes" not in run_cfg:
+    """Zero-shot evaluation needs the observation spaces of the training task, and its proprioceptive set: the
+    "base" and "paper" sets have the same shape and different meanings (a run saved before ``env.proprio``
+    existed used "base")."""
+    if not run_cfg:
+        return
+    trained = (run_cfg.get("env") or {}).get("proprio", "base")
+    if trained != env.cfg.proprio:
+        raise UserError(f"checkpoint '{path}' was trained with the '{trained}' proprioceptive set; task "
+                        f"'{env.cfg.task}' gives '{env.cfg.proprio}' (--set env.proprio={trained} to evaluate anyway)")
+    if "obs_shapes" not in run_cfg:
         return
     obs = env.get_observations()
     here = {k: list(v.shape[1:]) for k, v in obs.items()}

@@ -186,9 +186,12 @@ class Simulation:
             iterations=sc.iterations, ls_iterations=sc.ls_iterations, nconmax=sc.nconmax, njmax=sc.njmax,
         )
         self.solver.mjw_model.opt.warn_overflow = 0  # overflow is read from the OVERFLOW observable
+        # One sensing row per robot shape (world-major, template order), so a contact is told apart by the shape
+        # that made it: the paper's collision count needs "a non-foot link on the ground", and a foot sphere sits
+        # on the same body (the calf) as the shin capsule.
         self.contact_sensor = SensorContact(
             model,
-            sensing_bodies="*",
+            sensing_shapes=self.robot_shape_idx.reshape(-1).tolist(),
             counterpart_shapes=["obstacle_*", "ground"],
             measure_total=False,
         )
@@ -206,6 +209,7 @@ class Simulation:
         self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
         cp = self.contact_sensor.counterpart_indices
         ncol = self.contact_sensor.force_matrix.shape[1]
+        rs = self.robot_shapes_per_world
         is_obst = np.zeros((len(cp), ncol), dtype=bool)
         is_ground = np.zeros((len(cp), ncol), dtype=bool)
         obst_set = set(obst.ravel().tolist())
@@ -213,9 +217,17 @@ class Simulation:
             for c, s in enumerate(cols):
                 is_obst[r, c] = s in obst_set
                 is_ground[r, c] = s == self.ground_shape
+        self._is_obstacle_col = torch.as_tensor(is_obst.reshape(n, rs, ncol), device=device)
+        self._is_ground_col = torch.as_tensor(is_ground.reshape(n, rs, ncol), device=device)
+        tmpl_labels = [lbl.rsplit("/", 1)[-1] for lbl in tmpl.shape_label[:rs]]
+        missing = sorted(set(robot.foot_shapes) - set(tmpl_labels))
+        if missing:
+            raise ValueError(f"robot '{robot.name}': foot shapes {missing} not in {robot.mjcf_path}")
+        self.base_shape_mask = torch.as_tensor([b == self.base_body for b in tmpl.shape_body[:rs]], device=device)
+        """``[S]`` bool over the robot's shapes: those of the base body."""
+        self.foot_shape_mask = torch.as_tensor([lbl in robot.foot_shapes for lbl in tmpl_labels], device=device)
+        """``[S]`` bool over the robot's shapes: the feet (``RobotCfg.foot_shapes``)."""
         b = self.bodies_per_world
-        self._is_obstacle_col = torch.as_tensor(is_obst.reshape(n, b, ncol), device=device)
-        self._is_ground_col = torch.as_tensor(is_ground.reshape(n, b, ncol), device=device)
 
         # --- state and torch views --------------------------------------------------------------
         self.state_0, self.state_1 = model.state(), model.state()
@@ -237,7 +249,8 @@ class Simulation:
         self.overflow = wp.to_torch(self.observables.overflow)[:n]
         """Per-world bitmask ``[N]`` (int32) of the last step: capacity overflows, and the solver's iteration-limit
         bits (:data:`SOLVER_LIMIT_BITS`)."""
-        self.force_matrix = wp.to_torch(self.contact_sensor.force_matrix).view(n, b, ncol, 3)
+        self.force_matrix = wp.to_torch(self.contact_sensor.force_matrix).view(n, rs, ncol, 3)
+        """Contact force per robot shape and counterpart (obstacle slots, ground) ``[N, S, C, 3]`` [N]."""
         shape_xf = wp.to_torch(model.shape_transform).view(-1, 7)
         shape_scale = wp.to_torch(model.shape_scale).view(-1, 3)
         self._shape_xf, self._shape_scale = shape_xf, shape_scale
@@ -321,9 +334,17 @@ class Simulation:
 
     def contact_forces(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(robot-obstacle force magnitude ``[N]``, base-ground force magnitude ``[N]``) [N]."""
-        f = torch.linalg.vector_norm(self.force_matrix, dim=-1)  # [N, B, C]
+        f = torch.linalg.vector_norm(self.force_matrix, dim=-1)  # [N, S, C]
         obstacle = (f * self._is_obstacle_col).sum(dim=(1, 2))
-        ground = (f[:, self.base_body] * self._is_ground_col[:, self.base_body]).sum(dim=-1)
+        ground = (f * (self._is_ground_col & self.base_shape_mask[None, :, None])).sum(dim=(1, 2))
+        return obstacle, ground
+
+    def contact_touches(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(any robot shape touches an obstacle ``[N]`` bool, any non-foot robot shape touches the ground ``[N]``
+        bool) in the last physics step: a contact with a non-zero force, however small."""
+        f = torch.linalg.vector_norm(self.force_matrix, dim=-1) > 0.0  # [N, S, C]
+        obstacle = (f & self._is_obstacle_col).flatten(1).any(dim=1)
+        ground = (f & self._is_ground_col & ~self.foot_shape_mask[None, :, None]).flatten(1).any(dim=1)
         return obstacle, ground
 
     # ------------------------------------------------------------------------------------------

@@ -85,6 +85,12 @@ def _reward_presets():
     return getattr(mdp, "REWARD_PRESETS", None)
 
 
+def _proprio_sets():
+    from . import env
+
+    return getattr(env, "PROPRIO_LAYOUTS", None)
+
+
 def _fault_kinds():
     from .faults import KINDS
 
@@ -135,8 +141,8 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
                "overflow_envs": NON_NEGATIVE, "kind": OneOf(_fault_kinds), "huge_value": POSITIVE,
                "depth_pixels": AT_LEAST_ONE},
     EnvCfg: {"num_envs": AT_LEAST_ONE, "episode_length": AT_LEAST_ONE, "steps_per_iteration": AT_LEAST_ONE,
-             "spawn_yaw_range": NON_NEGATIVE, "init_joint_noise": NON_NEGATIVE,
-             "reward_preset": OneOf(_reward_presets)},
+             "spawn_yaw_range": NON_NEGATIVE, "init_joint_noise": NON_NEGATIVE, "spawn_xy_range": NON_NEGATIVE,
+             "reward_preset": OneOf(_reward_presets), "proprio": OneOf(_proprio_sets)},
     PPOCfg: {"gamma": UNIT_OPEN_LO, "lam": UNIT_OPEN_LO, "clip_param": POSITIVE, "entropy_coef": NON_NEGATIVE,
              "learning_rate": POSITIVE, "num_learning_epochs": AT_LEAST_ONE, "mini_batch_size": AT_LEAST_ONE,
              "min_mini_batches": AT_LEAST_ONE, "value_loss_coef": NON_NEGATIVE, "max_grad_norm": POSITIVE,

@@ -25,6 +25,7 @@ def make_robot_cfg() -> RobotCfg:
         action_scale=0.4,
         base_body="trunk",
         foot_bodies=tuple(f"{leg}_calf" for leg in _LEGS),
+        foot_shapes=tuple(f"{leg}_foot" for leg in _LEGS),
         camera_pos=(0.19, 0.0, 0.04),
         camera_pitch_deg=25.0,
         camera_vfov_deg=58.0,

@@ -1,6 +1,6 @@
 """Bank a training run's progress in the repository, so that it outlives the machine that trained it.
 
-    python scripts/bank.py RUN_DIR --into pretrained/thin_obstacle/mamba --where "NVIDIA H200"
+    python scripts/bank.py RUN_DIR --into pretrained/thin_walls/mamba --where "NVIDIA H200"
 
 ``RUN_DIR`` is a run folder (``config.json``, event files, ``model_<it>.pt``), or a checkpoint file with a
 ``config.json`` and the event files beside it. The bank folder then holds:
@@ -133,7 +133,7 @@ def bank_run(source: str, bank: str, where: str) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", help="run folder or checkpoint file")
-    p.add_argument("--into", required=True, help="bank folder, e.g. pretrained/thin_obstacle/mamba")
+    p.add_argument("--into", required=True, help="bank folder, e.g. pretrained/thin_walls/mamba")
     p.add_argument("--where", required=True, help="device that trained it, e.g. 'NVIDIA H200' or '2-core CPU'")
     args = p.parse_args()
     print(f"banked {bank_run(args.source, args.into, args.where)}")

@@ -13,7 +13,7 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 
-def make_env(task: str = "thin_obstacle", num_envs: int = 4, play: bool = False, **overrides):
+def make_env(task: str = "thin_walls", num_envs: int = 4, play: bool = False, **overrides):
     import robots
     from loco_warp.env import LocoEnv
     from loco_warp.registry import get_task
@@ -32,8 +32,8 @@ def make_env(task: str = "thin_obstacle", num_envs: int = 4, play: bool = False,
 
 @pytest.fixture(scope="session")
 def env():
-    """A 4-env thin_obstacle env (domain randomization on). Tests must not rely on its step count."""
-    return make_env("thin_obstacle", 4)
+    """A 4-env thin_walls env (domain randomization on). Tests must not rely on its step count."""
+    return make_env("thin_walls", 4)
 
 
 def run_script(script: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:

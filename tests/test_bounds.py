@@ -101,11 +101,11 @@ REFUSED = [pytest.param(path, value, id=f"{path.removeprefix('train.')}={value!r
 @pytest.fixture(scope="module")
 def bare_env():
     """4 envs, camera off (the depth group is still there, unrendered), short episodes."""
-    return make_env("thin_obstacle", 4, episode_length=30, camera__enabled=False)
+    return make_env("thin_walls", 4, episode_length=30, camera__enabled=False)
 
 
 def _configs(policy: str, assignments: list[str]):
-    return build_configs(Namespace(task="thin_obstacle", num_envs=4, device="cpu", policy=policy, max_iterations=1,
+    return build_configs(Namespace(task="thin_walls", num_envs=4, device="cpu", policy=policy, max_iterations=1,
                                    set=[*assignments, "env.camera.enabled=False"]))
 
 

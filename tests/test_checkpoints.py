@@ -20,7 +20,7 @@ from loco_warp.checkpoints import CheckpointError, list_checkpoints, read_checkp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 8  # env steps per iteration
-SMALL = ["--task", "thin_obstacle", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
+SMALL = ["--task", "thin_walls", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
          "--set", "env.episode_length=40", f"train.num_steps_per_env={STEPS}", "train.save_interval=1"]
 
 
@@ -67,7 +67,7 @@ def one_line(result, expected=2):
 
 
 def one_run(root):
-    runs = glob.glob(os.path.join(root, "thin_obstacle", "*"))
+    runs = glob.glob(os.path.join(root, "thin_walls", "*"))
     assert len(runs) == 1, runs
     return runs[0]
 
@@ -99,7 +99,7 @@ def killed_mid_write(tmp_path_factory):
                        env=env)
 
     def partial_tmp():
-        hits = glob.glob(os.path.join(root, "thin_obstacle", "*", ".model_3.pt.*.tmp"))
+        hits = glob.glob(os.path.join(root, "thin_walls", "*", ".model_3.pt.*.tmp"))
         return hits if hits and os.path.getsize(hits[0]) > 0 else None
 
     tmp_file = wait_for(proc, partial_tmp)[0]
@@ -131,7 +131,7 @@ def test_resume_skips_a_truncated_newest_checkpoint_and_restores_state_in_a_new_
     warnings = [ln for ln in r.stderr.splitlines() if ln.startswith("warning:")]
     assert len(warnings) == 1 and "model_3.pt" in warnings[0] and "truncated" in warnings[0], warnings
     assert f"resumed from {os.path.join(run, 'model_2.pt')} (iteration 2, env step counter {3 * STEPS}" in r.stdout
-    new = glob.glob(os.path.join(root, "thin_obstacle", "*_resumed"))
+    new = glob.glob(os.path.join(root, "thin_walls", "*_resumed"))
     assert len(new) == 1 and new[0] != run
     assert [os.path.basename(p) for p in list_checkpoints(new[0])] == ["model_4.pt", "model_3.pt"]
     a1, a2 = (read_checkpoint(os.path.join(run, f"model_{i}.pt")) for i in (1, 2))
@@ -156,7 +156,7 @@ def test_kill_at_any_moment_leaves_only_complete_checkpoints(tmp_path):
     root = tmp_path / "logs"
     proc = start_train(tmp_path, *SMALL, "--max_iterations", "1000", "--keep_checkpoints", "3", "--log_root",
                        str(root))
-    wait_for(proc, lambda: glob.glob(os.path.join(root, "thin_obstacle", "*", "model_3.pt")))
+    wait_for(proc, lambda: glob.glob(os.path.join(root, "thin_walls", "*", "model_3.pt")))
     time.sleep(0.15)  # somewhere in a later iteration: rollout, update or checkpoint write
     kill9(proc)
     ckpts = list_checkpoints(one_run(root))
@@ -186,14 +186,14 @@ def test_pickled_code_checkpoint_is_refused_and_never_runs(killed_mid_write, tmp
     assert "model_7.pt" in line and "refused" in line and "system" in line, line
     assert "refused" in one_line(script("play.py", "--checkpoint", str(evil), "--device", "cpu", capsys=capsys))
     # Inside a run folder it is refused too, not skipped in favour of the older checkpoint beside it.
-    run = logs / "thin_obstacle" / "old_run"
+    run = logs / "thin_walls" / "old_run"
     run.mkdir(parents=True)
     shutil.copy(os.path.join(killed_mid_write[1], "model_2.pt"), run / "model_2.pt")
     shutil.copy(evil, run / "model_7.pt")
     line = one_line(script("train.py", *SMALL, "--resume", "--log_root", str(logs), capsys=capsys))
     assert "model_7.pt" in line and "refused" in line
     assert not marker.exists()
-    assert os.listdir(logs / "thin_obstacle") == ["old_run"]  # no new run folder was left behind
+    assert os.listdir(logs / "thin_walls") == ["old_run"]  # no new run folder was left behind
 
 
 def test_corrupt_checkpoint_files_are_refused(tmp_path, capsys):
@@ -222,7 +222,7 @@ def test_wrong_architecture_is_refused_before_anything_is_written(killed_mid_wri
     line = one_line(script("train.py", *SMALL, "--policy", "concat", "--checkpoint", str(bare), "--log_root",
                             str(logs), capsys=capsys))
     assert "model_2.pt" in line and "incompatible with this actor" in line, line
-    assert not glob.glob(str(logs / "thin_obstacle" / "*"))
+    assert not glob.glob(str(logs / "thin_walls" / "*"))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -266,7 +266,7 @@ def test_curriculum_and_optimizer_state_are_restored_into_a_fresh_env(tmp_path):
 
 
 def _trace(seed, log_dir):
-    env = make_env("thin_obstacle", 4, episode_length=10, seed=seed)
+    env = make_env("thin_walls", 4, episode_length=10, seed=seed)
     runner = _runner(env, log_dir)
     out = []
 
@@ -301,7 +301,7 @@ def test_same_seed_is_bit_identical_and_another_seed_differs(tmp_path):
 
 @pytest.fixture(scope="module")
 def thin_env():
-    return make_env("thin_obstacle", 4, episode_length=40)
+    return make_env("thin_walls", 4, episode_length=40)
 
 
 def test_non_finite_actions_stop_training_without_saving(thin_env, tmp_path):

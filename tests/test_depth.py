@@ -9,7 +9,7 @@ from loco_warp.math_utils import quat_rotate
 
 
 def test_box_at_known_distance_reads_that_distance():
-    env = make_env("thin_obstacle", 2, domain_rand__enabled=False, camera__salt_min=0, camera__salt_max=0)
+    env = make_env("thin_walls", 2, domain_rand__enabled=False, camera__salt_min=0, camera__salt_max=0)
     distances = [0.4, 0.6]  # nearer than where the pitched-down optical axis meets the ground (~0.7 m)
     xf, half = (t.clone() for t in env.sim.obstacle_state())
     xf[:, :, 2] = -20.0
@@ -40,7 +40,7 @@ def test_box_at_known_distance_reads_that_distance():
 
 
 def test_salt_noise_sets_between_3_and_30_pixels_to_max_range():
-    env = make_env("thin_obstacle", 3, domain_rand__enabled=False)
+    env = make_env("thin_walls", 3, domain_rand__enabled=False)
     env.sim.depth[:] = 0.5  # a uniform fake frame: every salted pixel stands out
     env.cfg.camera.enabled = False  # use the fake frame instead of rendering
     obs = env._compute_observations()

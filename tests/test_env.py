@@ -103,7 +103,7 @@ def test_domain_randomization_in_range(env):
 
 def test_mass_and_inertia_are_redrawn_at_most_once_per_interval():
     """Mass/inertia redraws (each one a solver set_const over all worlds) are rate-limited; gains are not."""
-    env = make_env("thin_obstacle", 4, camera__enabled=False, domain_rand__inertial_interval=3)
+    env = make_env("thin_walls", 4, camera__enabled=False, domain_rand__inertial_interval=3)
     one = torch.tensor([True, False, False, False])
     mass, inertia, kp = env.mass_scale.clone(), env.inertia_scale.clone(), env.kp.clone()
     env._reset_envs(one)  # same control step as the initial reset: gains redrawn, mass and inertia kept
@@ -123,7 +123,7 @@ def test_mass_and_inertia_are_redrawn_at_most_once_per_interval():
 def test_replayed_model_notifications_equal_eager_ones():
     """sim.graph_notify: the resets' solver notifications (set_const over all worlds) replayed from captured
     graphs give the same solver constants and the same trajectories as eager notifications."""
-    envs = [make_env("thin_obstacle", 4, camera__enabled=False, sim__graph_notify=g) for g in (True, False)]
+    envs = [make_env("thin_walls", 4, camera__enabled=False, sim__graph_notify=g) for g in (True, False)]
     mjw = [e.sim.solver.mjw_model for e in envs]
     names = ("body_mass", "body_inertia", "body_subtreemass", "dof_invweight0", "body_invweight0", "actuator_acc0",
              "actuator_gainprm", "geom_friction", "geom_pos", "geom_quat", "geom_size")
@@ -155,7 +155,7 @@ def test_nan_env_is_reset_and_counted(env):
 
 
 def test_collision_is_counted_and_terminates_when_stuck():
-    env = make_env("thin_obstacle", 2, domain_rand__enabled=False, terminations__stuck_steps=5)
+    env = make_env("thin_walls", 2, domain_rand__enabled=False, terminations__stuck_steps=5)
     # A wall right in front of env 0's robot; env 1 has none nearby.
     xf, half = (t.clone() for t in env.sim.obstacle_state())
     xf[:, :, 2] = -20.0

@@ -210,7 +210,7 @@ def _fake_run(path, iterations, value, resumed_from=None, num_envs=4):
     from torch.utils.tensorboard import SummaryWriter
 
     os.makedirs(path)
-    cfg = {"task": "thin_obstacle", "policy": "mamba", "env": {"num_envs": num_envs},
+    cfg = {"task": "thin_walls", "policy": "mamba", "env": {"num_envs": num_envs},
            "rsl_rl": {"num_steps_per_env": 24}}
     if resumed_from:
         cfg["resumed_from"] = resumed_from
@@ -277,7 +277,7 @@ def test_met_obstacle_flags_episodes_that_reached_the_nearest_obstacle():
 
     from loco_warp.math_utils import quat_rotate
 
-    env = make_env("thin_obstacle", 3, play=True, domain_rand__enabled=False, camera__enabled=False)
+    env = make_env("thin_walls", 3, play=True, domain_rand__enabled=False, camera__enabled=False)
     n = env.num_envs
     xform, half = env.sim.obstacle_state()  # [N, K, 7], [N, K, 3]
     k = xform.shape[1]
@@ -301,11 +301,11 @@ def test_met_obstacle_flags_episodes_that_reached_the_nearest_obstacle():
 def seeds(tmp_path_factory):
     root = tmp_path_factory.mktemp("logs")
     for seed in (1, 2):
-        r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
+        r = run("train.py", "--task", "thin_walls", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
                 "--policy", "proprio_mlp", "--seed", str(seed), "--run_name", f"s{seed}", "--log_root", str(root),
                 *FAST)
         assert r.returncode == 0, r.stderr[-3000:]
-    runs = sorted(glob.glob(str(root / "thin_obstacle" / "*")))
+    runs = sorted(glob.glob(str(root / "thin_walls" / "*")))
     assert len(runs) == 2
     return root, runs
 
@@ -355,7 +355,7 @@ def test_evaluate_two_seeds_exact_episodes_and_aggregate(seeds, tmp_path):
     md = (tmp_path / "eval.md").read_text()
     assert len(report["runs"]) == 2
     for rr in report["runs"]:
-        assert rr["task"] == "thin_obstacle" and rr["policy"] == "proprio_mlp"  # the training task by default
+        assert rr["task"] == "thin_walls" and rr["policy"] == "proprio_mlp"  # the training task by default
         _check_run(rr, 6, 4)
         assert rr["reward_preset"] == rr["train_reward_preset"] == "learnable"
         assert f"{rr['summary']['return']['mean']:.2f} ± {rr['summary']['return']['std']:.2f}" in md
@@ -365,7 +365,7 @@ def test_evaluate_two_seeds_exact_episodes_and_aggregate(seeds, tmp_path):
     assert agg["summary"]["distance"]["mean"] == pytest.approx(np.mean(means))
     assert agg["summary"]["distance"]["std"] == pytest.approx(np.std(means))
     assert "Over runs" in md and f"{agg['summary']['distance']['mean']:.2f} ±" in md
-    assert "| thin_obstacle | proprio_mlp |" in r.stdout  # the printed table
+    assert "| thin_walls | proprio_mlp |" in r.stdout  # the printed table
 
 
 def test_evaluate_zero_shot_on_rugged_and_refused_when_spaces_differ(seeds, tmp_path):
@@ -376,11 +376,11 @@ def test_evaluate_zero_shot_on_rugged_and_refused_when_spaces_differ(seeds, tmp_
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "eval.json").read_text() == "{}"
     (rr,) = json.loads((tmp_path / "eval_1.json").read_text())["runs"]
-    assert rr["task"] == "rugged" and rr["train_task"] == "thin_obstacle"
+    assert rr["task"] == "rugged" and rr["train_task"] == "thin_walls"
     _check_run(rr, 2, 2)
     assert rr["summary"]["met_obstacle"]["mean"] == 0.0 and rr["summary"]["collisions"]["mean"] is None
     # Other depth stack: refused while checking every task up front, before evaluating the first one.
-    r = run("evaluate.py", "--checkpoint", runs[0], "--task", "thin_obstacle", "rugged", "--episodes", "2",
+    r = run("evaluate.py", "--checkpoint", runs[0], "--task", "thin_walls", "rugged", "--episodes", "2",
             "--num_envs", "1", "--device", "cpu", "--out", str(tmp_path), "--set", "env.camera.stack=2")
     _one_line_error(r, "trained with observations", "rugged")
     assert sorted(os.listdir(tmp_path)) == ["eval.json", "eval_1.json", "eval_1.md"]
@@ -392,10 +392,10 @@ def test_plot_writes_curves_for_one_and_for_two_runs(seeds, tmp_path):
     root, runs = seeds
     r = run("plot.py", runs[0], "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "proprio_mlp on thin_obstacle: 1 run(s)" in r.stdout
+    assert "proprio_mlp on thin_walls: 1 run(s)" in r.stdout
     r = run("plot.py", str(root), "--out", str(tmp_path))  # a folder holding both runs; the first PNGs are kept
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "proprio_mlp on thin_obstacle: 2 run(s)" in r.stdout
+    assert "proprio_mlp on thin_walls: 2 run(s)" in r.stdout
     for suffix in ("", "_1"):
         for axis in ("env_steps", "wall_clock", "iterations"):
             im = np.asarray(Image.open(tmp_path / f"curves_{axis}{suffix}.png").convert("L"))
@@ -467,13 +467,13 @@ def test_noise_scale_scales_the_policys_action_std_and_refuses_bad_values():
 
 def test_bank_keeps_the_newest_checkpoint_and_the_whole_curve_of_a_resumed_run(seeds, tmp_path):
     _, runs = seeds
-    bank = tmp_path / "pretrained" / "thin_obstacle" / "proprio_mlp"
+    bank = tmp_path / "pretrained" / "thin_walls" / "proprio_mlp"
     r = run("bank.py", runs[0], "--into", str(bank), "--where", "CPU")
     assert r.returncode == 0, r.stderr[-3000:]
     assert [os.path.basename(p) for p in glob.glob(str(bank / "model_*.pt"))] == ["model_1.pt"]
     # resume from the bank folder, then bank the continuation: one checkpoint, two segments, one curve
     child = tmp_path / "logs" / "child"
-    r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
+    r = run("train.py", "--task", "thin_walls", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
             "--policy", "proprio_mlp", "--checkpoint", str(bank), "--log_dir", str(child), *FAST)
     assert r.returncode == 0, r.stderr[-3000:]
     r = run("bank.py", str(child), "--into", str(bank), "--where", "CPU, resumed")

@@ -28,8 +28,8 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def fenv():
-    """16 thin_obstacle envs, depth on, 1% of envs per step get a poisoned joint state, 1% a poisoned image."""
-    return make_env("thin_obstacle", N, faults__state_fraction=0.01, faults__depth_fraction=0.01,
+    """16 thin_walls envs, depth on, 1% of envs per step get a poisoned joint state, 1% a poisoned image."""
+    return make_env("thin_walls", N, faults__state_fraction=0.01, faults__depth_fraction=0.01,
                     faults__kind="mixed")
 
 

@@ -23,7 +23,7 @@ from loco_warp.runner import TrainingInterrupted, build_configs, make_runner
 from loco_warp.train_cfg import ModelCfg
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SMALL = ["--task", "thin_obstacle", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
+SMALL = ["--task", "thin_walls", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
          "--set", "env.episode_length=40", "env.camera.enabled=False", "train.num_steps_per_env=4",
          "train.save_interval=1", "train.ppo.num_learning_epochs=1", "train.ppo.min_mini_batches=2"]
 
@@ -65,7 +65,7 @@ def test_checkpoint_write_failure_stops_training_in_one_line_and_keeps_the_previ
     msg = lines[0]
     assert "ENOSPC" in msg and "No space left on device" in msg and "model_1.pt" in msg, msg
     assert "iteration 1" in msg and "model_0.pt" in msg, msg
-    (run,) = glob.glob(str(root / "thin_obstacle" / "*"))
+    (run,) = glob.glob(str(root / "thin_walls" / "*"))
     assert [os.path.basename(p) for p in list_checkpoints(run)] == ["model_0.pt"]
     assert not glob.glob(os.path.join(run, ".*.tmp"))  # the half-written file was removed
     assert disk.saves == 2  # training stopped at the failed write: no further iteration, no retry
@@ -83,7 +83,7 @@ def test_sigint_finishes_the_iteration_writes_a_final_checkpoint_and_exits_in_on
                                 cwd=ROOT, stdout=out, stderr=err, text=True)
         try:
             t0 = time.time()
-            while not glob.glob(str(root / "thin_obstacle" / "*" / "model_0.pt")):
+            while not glob.glob(str(root / "thin_walls" / "*" / "model_0.pt")):
                 assert proc.poll() is None, (tmp_path / "err.txt").read_text()[-3000:]
                 assert time.time() - t0 < 300, "no checkpoint after 300 s"
                 time.sleep(0.05)
@@ -111,11 +111,11 @@ def test_sigint_finishes_the_iteration_writes_a_final_checkpoint_and_exits_in_on
 
 @pytest.fixture(scope="module")
 def bare_env():
-    return make_env("thin_obstacle", 4, episode_length=40, camera__enabled=False)
+    return make_env("thin_walls", 4, episode_length=40, camera__enabled=False)
 
 
 def _runner(env, log_dir):
-    _, env_cfg, train_cfg = build_configs(Namespace(task="thin_obstacle", num_envs=4, device="cpu",
+    _, env_cfg, train_cfg = build_configs(Namespace(task="thin_walls", num_envs=4, device="cpu",
                                                     policy="proprio_mlp", set=SMALL[SMALL.index("--set") + 1:]))
     train_cfg.model = ModelCfg(proprio_hidden=(32,), head_hidden=(32,))
     env.cfg.steps_per_iteration = env_cfg.steps_per_iteration

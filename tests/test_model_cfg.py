@@ -26,7 +26,7 @@ from loco_warp.models.storage import PackedRolloutStorage
 from loco_warp.runner import build_configs, find_trained_policy, saved_model
 from loco_warp.train_cfg import MODEL_ARGS, ModelCfg, TrainCfg, model_cfg_from_dict, to_rsl_rl
 
-PRETRAINED = os.path.join(ROOT, "pretrained", "thin_obstacle", "mamba")
+PRETRAINED = os.path.join(ROOT, "pretrained", "thin_walls", "mamba")
 SMALL = ModelCfg(d_model=32, num_tokens=32, proprio_hidden=(32,), head_hidden=(32,))
 NOT_MODEL_CFG = {"self", "obs", "obs_groups", "obs_set", "output_dim", "distribution_cfg", "mixed_precision",
                  "backbone", "use_proprio", "use_depth"}
@@ -35,7 +35,7 @@ NOT_MODEL_CFG = {"self", "obs", "obs_groups", "obs_set", "output_dim", "distribu
 
 
 def _configs(*assignments, **flags):
-    return build_configs(Namespace(task="thin_obstacle", set=list(assignments), **flags))[2]
+    return build_configs(Namespace(task="thin_walls", set=list(assignments), **flags))[2]
 
 
 def _leaves(d: dict, prefix: str = ""):
@@ -102,7 +102,7 @@ def _run(tmp_path, config: dict):
     (run / "config.json").write_text(json.dumps(config))
     cfg = TrainCfg()
     cfg.model.d_model = 7  # a task/--set value: replaced by the run's
-    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
+    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_walls", cfg)
     return cfg
 
 
@@ -131,10 +131,10 @@ def test_old_run_configs_map_onto_train_model(tmp_path):
 
 
 def test_committed_old_format_run_maps_and_plays(tmp_path):
-    """The first banked segment of pretrained/thin_obstacle/mamba was saved with train.policy_kwargs: the banked
+    """The first banked segment of pretrained/thin_walls/mamba was saved with train.policy_kwargs: the banked
     checkpoint beside that config loads and plays (play.py only reads the run folder), and the bank plays one
     whole episode."""
-    old_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
+    old_cfg = os.path.join(PRETRAINED, "runs", "thin_walls_mamba_cpu64_seed3", "config.json")
     with open(old_cfg) as f:
         saved = json.load(f)
     assert "policy_kwargs" in saved["train"] and "model" not in saved["train"]  # the old format
@@ -158,9 +158,9 @@ def test_committed_old_format_run_maps_and_plays(tmp_path):
 
 
 def test_gpu_trained_bank_plays_on_the_cpu():
-    """The bank trained on a GPU (pretrained/thin_obstacle/mamba_h100_e1024, saved from cuda tensors) loads and
+    """The bank trained on a GPU (pretrained/thin_walls/mamba_h100_e1024, saved from cuda tensors) loads and
     plays on a CPU-only machine, and playing leaves the bank as it was."""
-    bank = os.path.join(ROOT, "pretrained", "thin_obstacle", "mamba_h100_e1024")
+    bank = os.path.join(ROOT, "pretrained", "thin_walls", "mamba_h100_e1024")
     with open(os.path.join(bank, "config.json")) as f:
         assert json.load(f)["env"]["num_envs"] == 1024  # the GPU run's config, not a CPU one
     before = {n: os.path.getmtime(os.path.join(bank, n)) for n in os.listdir(bank)}

@@ -18,14 +18,14 @@ FAST = ["--set", "env.episode_length=40"]
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("logs")
-    r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
+    r = run("train.py", "--task", "thin_walls", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
             "--log_root", str(root), *FAST)
     assert r.returncode == 0, r.stderr[-3000:]
     return root
 
 
 def test_train_writes_checkpoint_and_config(trained):
-    runs = glob.glob(str(trained / "thin_obstacle" / "*"))
+    runs = glob.glob(str(trained / "thin_walls" / "*"))
     assert len(runs) == 1
     ckpts = sorted(glob.glob(os.path.join(runs[0], "model_*.pt")))
     assert ckpts, "no checkpoint written"
@@ -40,21 +40,21 @@ def test_train_writes_checkpoint_and_config(trained):
 
 
 def test_play_loads_latest_checkpoint(trained):
-    r = run("play.py", "--task", "thin_obstacle", "--num_envs", "4", "--episodes", "4", "--device", "cpu",
+    r = run("play.py", "--task", "thin_walls", "--num_envs", "4", "--episodes", "4", "--device", "cpu",
             "--log_root", str(trained), *FAST)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "return:" in r.stdout and "distance:" in r.stdout and "collisions:" in r.stdout
 
 
 def test_export_writes_onnx_and_torchscript(trained, tmp_path):
-    r = run("export.py", "--task", "thin_obstacle", "--device", "cpu", "--log_root", str(trained),
+    r = run("export.py", "--task", "thin_walls", "--device", "cpu", "--log_root", str(trained),
             "--out", str(tmp_path / "exp"))
     assert r.returncode == 0, r.stderr[-3000:]
     assert (tmp_path / "exp" / "policy.onnx").exists() and (tmp_path / "exp" / "policy.pt").exists()
 
 
 def test_unknown_task_lists_registered_tasks():
-    _one_line_error(run("train.py", "--task", "moon_walk"), "moon_walk", "thin_obstacle")
+    _one_line_error(run("train.py", "--task", "moon_walk"), "moon_walk", "thin_walls")
 
 
 @pytest.mark.parametrize("value", ["0", "-3", "abc", "2.5"])
@@ -77,7 +77,7 @@ def test_corrupt_checkpoint(tmp_path):
 
 
 def test_incompatible_checkpoint(trained, tmp_path):
-    ckpt = sorted(glob.glob(str(trained / "thin_obstacle" / "*" / "model_*.pt")))[-1]
+    ckpt = sorted(glob.glob(str(trained / "thin_walls" / "*" / "model_*.pt")))[-1]
     d = torch.load(ckpt, weights_only=False)
     d["actor_state_dict"] = {k + "_x": v for k, v in d["actor_state_dict"].items()}
     foreign = tmp_path / "model_0.pt"
@@ -93,12 +93,12 @@ def test_bad_override_and_device():
 
 
 def test_log_dir_with_checkpoints_is_not_overwritten(trained):
-    run_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    run_dir = glob.glob(str(trained / "thin_walls" / "*"))[0]
     _one_line_error(run("train.py", "--log_dir", run_dir, "--num_envs", "1"), "already holds checkpoints")
 
 
 def test_zero_shot_play_on_other_tasks(trained):
-    ckpt_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    ckpt_dir = glob.glob(str(trained / "thin_walls" / "*"))[0]
     for task in ("rugged", "dynamic_obstacle"):
         r = run("play.py", "--task", task, "--checkpoint", ckpt_dir, "--num_envs", "2", "--episodes", "2",
                 "--device", "cpu", *FAST)
@@ -107,7 +107,7 @@ def test_zero_shot_play_on_other_tasks(trained):
 
 
 def test_zero_shot_with_other_observation_spaces_is_refused(trained):
-    ckpt_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
+    ckpt_dir = glob.glob(str(trained / "thin_walls" / "*"))[0]
     r = run("play.py", "--task", "rugged", "--checkpoint", ckpt_dir, "--num_envs", "2", "--device", "cpu",
             "--set", "env.camera.stack=2")
     _one_line_error(r, "trained with observations", "rugged")
@@ -126,12 +126,12 @@ def test_snapshot_writes_pictures(tmp_path):
 
 
 def test_resume_from_checkpoint_continues_in_a_new_run(trained):
-    run_dir = glob.glob(str(trained / "thin_obstacle" / "*"))[0]
-    r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu",
+    run_dir = glob.glob(str(trained / "thin_walls" / "*"))[0]
+    r = run("train.py", "--task", "thin_walls", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu",
             "--log_root", str(trained), "--checkpoint", run_dir, "--run_name", "resumed", *FAST)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resumed from" in r.stdout
-    resumed = glob.glob(str(trained / "thin_obstacle" / "*_resumed"))
+    resumed = glob.glob(str(trained / "thin_walls" / "*_resumed"))
     assert len(resumed) == 1 and glob.glob(os.path.join(resumed[0], "model_*.pt"))
     assert sorted(glob.glob(os.path.join(run_dir, "model_*.pt")))  # the source run is left as it was
 
@@ -139,11 +139,11 @@ def test_resume_from_checkpoint_continues_in_a_new_run(trained):
 def test_resume_refuses_a_run_with_other_mlp_activations(tmp_path):
     """A run saved before the MLPs became ELU (no activation in its actor config) is refused with the flag to
     add, instead of silently loading ReLU weights into ELU layers."""
-    run_dir = tmp_path / "thin_obstacle" / "old_relu_run"
+    run_dir = tmp_path / "thin_walls" / "old_relu_run"
     run_dir.mkdir(parents=True)
     torch.save({"actor_state_dict": {}, "critic_state_dict": {}, "iter": 3}, run_dir / "model_3.pt")
     (run_dir / "config.json").write_text(json.dumps({"policy": "mamba", "rsl_rl": {"actor": {"backbone": "mamba"}}}))
     r = run("train.py", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu", "--log_root", str(tmp_path),
             "--checkpoint", str(run_dir))
     _one_line_error(r, "trained with relu MLPs", "activation")
-    assert sorted(os.listdir(tmp_path / "thin_obstacle")) == ["old_relu_run"]  # no new run folder left behind
+    assert sorted(os.listdir(tmp_path / "thin_walls")) == ["old_relu_run"]  # no new run folder left behind

@@ -249,12 +249,12 @@ def test_mlps_are_elu_and_old_relu_runs_load_as_relu(tmp_path):
     (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
                                                  "rsl_rl": {"actor": {"backbone": "mamba"}}}))
     cfg = TrainCfg()
-    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
+    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_walls", cfg)
     assert cfg.model.activation == "relu"
     (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
                                                  "rsl_rl": {"actor": {"activation": "elu"}}}))
     cfg = TrainCfg()
-    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_obstacle", cfg)
+    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_walls", cfg)
     assert cfg.model.activation == "elu"
 
 

@@ -13,7 +13,7 @@ from loco_warp.registry import get_task, list_tasks, register_task
 from loco_warp.terrain import Terrain, rugged_blocks
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl
 
-PAPER_TASKS = {"thin_obstacle", "rugged", "dynamic_obstacle", "thin_obstacle_rugged"}
+PAPER_TASKS = {"thin_walls", "rugged", "dynamic_obstacle", "thin_obstacle_rugged"}
 
 
 def test_paper_tasks_are_registered():
@@ -22,8 +22,8 @@ def test_paper_tasks_are_registered():
 
 def test_registry_rejects_duplicates_and_unknown_names():
     with pytest.raises(ValueError, match="already registered"):
-        register_task("thin_obstacle", make_env_cfg=EnvCfg, make_train_cfg=TrainCfg)
-    with pytest.raises(KeyError, match="thin_obstacle"):
+        register_task("thin_walls", make_env_cfg=EnvCfg, make_train_cfg=TrainCfg)
+    with pytest.raises(KeyError, match="thin_walls"):
         get_task("no_such_task")
 
 
@@ -80,7 +80,7 @@ def test_rugged_spawns_on_tiles_and_curriculum_moves_rows():
 
 def test_dynamic_obstacles_move_and_static_ones_do_not():
     dyn = make_env("dynamic_obstacle", 2, domain_rand__enabled=False, obstacles__density=(1.0, 1.0))
-    static = make_env("thin_obstacle", 2, domain_rand__enabled=False, obstacles__density=(1.0, 1.0))
+    static = make_env("thin_walls", 2, domain_rand__enabled=False, obstacles__density=(1.0, 1.0))
     for env, moves in ((dyn, True), (static, False)):
         before = env.sim.obstacle_state()[0][..., :2].clone()
         for _ in range(5):

@@ -51,8 +51,8 @@ def test_register_task_without_train_cfg_gets_the_default():
 
 @pytest.fixture(scope="module")
 def plain_env():
-    """thin_obstacle, 4 envs, no camera, no domain randomization, default terms."""
-    return make_env("thin_obstacle", 4, camera__enabled=False, domain_rand__enabled=False)
+    """thin_walls, 4 envs, no camera, no domain randomization, default terms."""
+    return make_env("thin_walls", 4, camera__enabled=False, domain_rand__enabled=False)
 
 
 def _old_check(env, tc):
@@ -136,7 +136,7 @@ def test_a_task_adds_replaces_and_removes_terms_without_library_edits():
     resets: list[torch.Tensor] = []
 
     def make_env_cfg(play: bool = False):
-        cfg = get_task("thin_obstacle").make_env_cfg(play=play)
+        cfg = get_task("thin_walls").make_env_cfg(play=play)
         cfg.task = "_custom_terms"
         cfg.terminations.terms = {
             "out_of_bounds": TerminationTerm(func=out_of_bounds, params={"max_lateral": 1.0}),  # added

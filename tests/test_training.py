@@ -13,7 +13,7 @@ from loco_warp.train_cfg import ModelCfg, TrainCfg
 
 @pytest.fixture(scope="module")
 def small_env():
-    return make_env("thin_obstacle", 4, episode_length=30)
+    return make_env("thin_walls", 4, episode_length=30)
 
 
 @pytest.mark.parametrize("policy", list(POLICIES))

@@ -22,7 +22,7 @@ from loco_warp.validation import CONSTRAINTS, _hints, validate_configs
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def configs(*assignments, task="thin_obstacle", **flags):
+def configs(*assignments, task="thin_walls", **flags):
     """build_configs with an argparse-like namespace (the attributes the scripts set)."""
     return build_configs(Namespace(task=task, set=list(assignments), **flags))
 

@@ -15,10 +15,10 @@ FAST = ["--device", "cpu", "--num_envs", "2", "--set", "env.episode_length=40"]
 def checkpoint(tmp_path_factory):
     """A 1-iteration proprio_mlp run (untrained is fine: only the recording is tested)."""
     root = tmp_path_factory.mktemp("logs")
-    r = run_script("train.py", "--task", "thin_obstacle", "--max_iterations", "1", "--policy", "proprio_mlp",
+    r = run_script("train.py", "--task", "thin_walls", "--max_iterations", "1", "--policy", "proprio_mlp",
                    "--log_root", str(root), *FAST, "train.num_steps_per_env=2")
     assert r.returncode == 0, r.stderr[-3000:]
-    return str(next((root / "thin_obstacle").iterdir()))
+    return str(next((root / "thin_walls").iterdir()))
 
 
 @pytest.fixture(scope="module")

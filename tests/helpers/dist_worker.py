@@ -25,7 +25,7 @@ from loco_warp.runner import build_configs, make_env, make_runner  # noqa: E402
 def main() -> None:
     out = sys.argv[1]
     ranks = ranks_from_env(True)
-    args = argparse.Namespace(task="thin_obstacle", num_envs=4, seed=5, device="cpu", policy=None, max_iterations=2,
+    args = argparse.Namespace(task="thin_walls", num_envs=4, seed=5, device="cpu", policy=None, max_iterations=2,
                               set=["env.episode_length=12", "train.save_interval=1"])
     _, env_cfg, train_cfg = build_configs(args)
     env_cfg.device = rank_device(ranks, "cpu")
