@@ -37,9 +37,9 @@ class LocoRunner(OnPolicyRunner):
     the newest ``keep_checkpoints`` of the run are kept (0: all), and they carry the env's curriculum;
     loading never unpickles code; a non-finite policy, a GPU out-of-memory error or a checkpoint that cannot
     be written (disk full) stops training with one line (:class:`~loco_warp.cli.TrainingError`) and saves
-    nothing over the last good checkpoint. Ctrl-C (SIGINT) finishes the iteration in progress, writes a
-    final checkpoint of it and stops (:class:`TrainingInterrupted`); a second Ctrl-C abandons the iteration
-    and stops at once, without a final checkpoint."""
+    nothing over the last good checkpoint. Ctrl-C (SIGINT) or SIGTERM finishes the iteration in progress,
+    writes a final checkpoint of it and stops (:class:`TrainingInterrupted`); a second one of either abandons
+    the iteration and stops at once, without a final checkpoint."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu",
                  keep_checkpoints: int = 5):
@@ -54,7 +54,8 @@ class LocoRunner(OnPolicyRunner):
         self.iteration_callbacks.append(LocoRunner._check_policy_finite)
         self.iteration_callbacks.append(LocoRunner._log_rollout_health)
         self.iteration_callbacks.append(LocoRunner._stop_if_interrupted)
-        self._interrupted = False  # set by the SIGINT handler learn() installs
+        self._interrupted = False  # set by the SIGINT/SIGTERM handler learn() installs
+        self._stop_signal = signal.SIGINT  # the signal that set it (the latest one)
         self._blind_warned = False
         # Training wall-clock [s] of the runs this one resumed from (a checkpoint's infos["wall_clock_s"]);
         # checkpoints store it plus the time since this run's learn() started.
@@ -152,15 +153,17 @@ class LocoRunner(OnPolicyRunner):
         except _StopAfterIteration as stop:
             where = (f"final checkpoint {stop.checkpoint}" if stop.checkpoint
                      else "no log folder, so no checkpoint was written")
-            raise TrainingInterrupted(f"stopped after iteration {stop.iteration} (SIGINT); {where}",
-                                      stop.checkpoint) from None
+            sig = self._stop_signal
+            raise TrainingInterrupted(f"stopped after iteration {stop.iteration} ({sig.name}); {where}",
+                                      stop.checkpoint, sig) from None
         except KeyboardInterrupt:
             if not self._interrupted:
                 raise
             self.alg.storage.clear()  # the abandoned rollout: a later learn() starts a new one
-            raise TrainingInterrupted(f"second SIGINT: abandoned iteration "
+            sig = self._stop_signal
+            raise TrainingInterrupted(f"second {sig.name}: abandoned iteration "
                                       f"{self._iteration_in_progress()} without a final checkpoint "
-                                      f"({self._last_checkpoint()})") from None
+                                      f"({self._last_checkpoint()})", None, sig) from None
         except Exception as e:
             if is_out_of_memory(e):
                 raise TrainingError(self._oom_message()) from None
@@ -172,32 +175,39 @@ class LocoRunner(OnPolicyRunner):
 
     @contextlib.contextmanager
     def _sigint_finishes_the_iteration(self):
-        """While training: the first SIGINT only sets a flag (the iteration in progress goes on, and
-        :meth:`_stop_if_interrupted` ends training after it), a second raises KeyboardInterrupt. Only in the
-        main thread (elsewhere Python delivers no signals); the previous handler comes back afterwards."""
+        """While training: the first SIGINT or SIGTERM only sets a flag (the iteration in progress goes on, and
+        :meth:`_stop_if_interrupted` ends training after it), a second of either raises KeyboardInterrupt. Only
+        in the main thread (elsewhere Python delivers no signals); the previous handlers come back afterwards."""
         if threading.current_thread() is not threading.main_thread():
             yield
             return
 
         def handler(signum, frame):
+            self._stop_signal = signal.Signals(signum)
             if self._interrupted:
                 raise KeyboardInterrupt
             self._interrupted = True
-            note = (f"interrupt: finishing iteration {self._iteration_in_progress()}, then writing a final "
-                    f"checkpoint (Ctrl-C again to abandon it)\n")
+            it = self._iteration_in_progress()
+            if signum == signal.SIGINT:
+                note = (f"interrupt: finishing iteration {it}, then writing a final checkpoint (Ctrl-C again to "
+                        f"abandon it)\n")
+            else:
+                note = (f"terminate ({self._stop_signal.name}): finishing iteration {it}, then writing a final "
+                        f"checkpoint (a second signal abandons it)\n")
             with contextlib.suppress(OSError):  # not print(): the main thread may be inside a print
                 os.write(sys.stdout.fileno(), note.encode())
 
-        previous = signal.signal(signal.SIGINT, handler)
+        previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
             yield
         finally:
-            signal.signal(signal.SIGINT, previous)
+            for sig, old in previous.items():
+                signal.signal(sig, old)
 
     @staticmethod
     def _stop_if_interrupted(runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
-        """Iteration callback (the last one, after the finiteness check): after a SIGINT, write iteration
-        ``it``'s checkpoint (atomically, as every other) and end training."""
+        """Iteration callback (the last one, after the finiteness check): after a SIGINT or SIGTERM, write
+        iteration ``it``'s checkpoint (atomically, as every other) and end training."""
         if not runner._interrupted:
             return
         path = None

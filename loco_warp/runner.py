@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import signal
 import sys
 
 from .cli import (
@@ -152,17 +153,26 @@ def is_out_of_memory(e: BaseException) -> bool:
 
 
 class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C (SIGINT) stopped :meth:`~loco_warp.loco_runner.LocoRunner.learn`; the message is one line saying
-    where (``checkpoint``: the final checkpoint written, or None). A KeyboardInterrupt, so callers that do not
-    know it treat it as one; scripts/train.py prints it and exits with code 130."""
+    """Ctrl-C (SIGINT) or SIGTERM stopped :meth:`~loco_warp.loco_runner.LocoRunner.learn`; the message is one
+    line saying where (``checkpoint``: the final checkpoint written, or None; ``signum``: the signal that
+    stopped it, the second one when a second abandoned the iteration). A KeyboardInterrupt, so callers that do
+    not know it treat it as one; scripts/train.py prints it and exits with :attr:`exit_code` (130 for SIGINT,
+    143 for SIGTERM)."""
 
-    def __init__(self, message: str, checkpoint: str | None = None):
+    def __init__(self, message: str, checkpoint: str | None = None, signum: int = signal.SIGINT):
         super().__init__(message)
         self.checkpoint = checkpoint
+        self.signum = signal.Signals(signum)
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal number, as a shell reports a process that the signal ended."""
+        return 128 + int(self.signum)
 
 
 class _StopAfterIteration(BaseException):
-    """Raised by the interrupt check after the iteration that saw Ctrl-C, once its checkpoint is written."""
+    """Raised by the interrupt check after the iteration that saw Ctrl-C or SIGTERM, once its checkpoint is
+    written."""
 
     def __init__(self, iteration: int, checkpoint: str | None):
         super().__init__(iteration, checkpoint)

@@ -106,9 +106,9 @@ def main() -> None:
     print(f"task {spec.name} | {env.num_envs} envs on {where} | policy {train_cfg.policy} | logs {log_dir}")
     try:
         runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
-    except TrainingInterrupted as e:  # Ctrl-C: the iteration in progress finished and was saved (see LocoRunner)
+    except TrainingInterrupted as e:  # Ctrl-C / SIGTERM: the iteration in progress finished and was saved
         print(f"interrupted: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
-        sys.exit(130)
+        sys.exit(e.exit_code)  # 130 (SIGINT) or 143 (SIGTERM)
 
 
 if __name__ == "__main__":

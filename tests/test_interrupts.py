@@ -1,5 +1,5 @@
-"""Training that has to stop on the outside's word: a checkpoint that cannot be written (disk full) and Ctrl-C
-(SIGINT). Both end with one line; the checkpoints on disk are complete and load."""
+"""Training that has to stop on the outside's word: a checkpoint that cannot be written (disk full), Ctrl-C
+(SIGINT) and SIGTERM. Each ends with one line; the checkpoints on disk are complete and load."""
 
 from __future__ import annotations
 
@@ -73,9 +73,8 @@ def test_checkpoint_write_failure_stops_training_in_one_line_and_keeps_the_previ
     assert ckpt["iter"] == 0 and ckpt["actor_state_dict"]
 
 
-def test_sigint_finishes_the_iteration_writes_a_final_checkpoint_and_exits_in_one_line(tmp_path):
-    """scripts/train.py gets SIGINT after its first checkpoint: it ends the iteration in progress, saves it
-    atomically, exits with 130 and one line on stderr naming the final checkpoint, which loads."""
+def _signal_after_first_checkpoint(tmp_path, sig: int) -> tuple[int, str, str]:
+    """Run scripts/train.py, send it ``sig`` once its first checkpoint exists; (exit code, stdout, stderr)."""
     root = tmp_path / "logs"
     with open(tmp_path / "out.txt", "w") as out, open(tmp_path / "err.txt", "w") as err:
         proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "scripts", "train.py"), *SMALL,
@@ -87,26 +86,47 @@ def test_sigint_finishes_the_iteration_writes_a_final_checkpoint_and_exits_in_on
                 assert proc.poll() is None, (tmp_path / "err.txt").read_text()[-3000:]
                 assert time.time() - t0 < 300, "no checkpoint after 300 s"
                 time.sleep(0.05)
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             rc = proc.wait(timeout=300)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-    stderr = (tmp_path / "err.txt").read_text()
-    assert rc == 130, (rc, stderr[-3000:])
+    return rc, (tmp_path / "out.txt").read_text(), (tmp_path / "err.txt").read_text()
+
+
+def _assert_final_checkpoint(stderr: str, name: str) -> None:
+    """stderr ends in the one ``interrupted:`` line naming signal ``name`` and the final checkpoint, which is
+    the run's newest, complete, and loads (with its optimizer state)."""
     lines = [ln for ln in stderr.strip().splitlines() if ln.startswith("interrupted:")]
     assert len(lines) == 1 and stderr.strip().splitlines()[-1] == lines[0], stderr[-3000:]
     assert not [ln for ln in stderr.splitlines() if ln.startswith(("Traceback", "error:"))], stderr[-3000:]
-    m = re.fullmatch(r"interrupted: stopped after iteration (\d+) \(SIGINT\); final checkpoint (\S+model_(\d+)\.pt)",
+    m = re.fullmatch(rf"interrupted: stopped after iteration (\d+) \({name}\); final checkpoint (\S+model_(\d+)\.pt)",
                      lines[0])
     assert m and m.group(1) == m.group(3), lines[0]
-    assert "interrupt: finishing iteration" in (tmp_path / "out.txt").read_text()
     it, path = int(m.group(1)), m.group(2)
     run = os.path.dirname(path)
     assert list_checkpoints(run)[0] == path and not glob.glob(os.path.join(run, ".*.tmp"))
     ckpt = read_checkpoint(path)
     assert ckpt["iter"] == it >= 1 and ckpt["optimizer_state_dict"]["state"]
+
+
+def test_sigint_finishes_the_iteration_writes_a_final_checkpoint_and_exits_in_one_line(tmp_path):
+    """scripts/train.py gets SIGINT after its first checkpoint: it ends the iteration in progress, saves it
+    atomically, exits with 130 and one line on stderr naming the final checkpoint, which loads."""
+    rc, stdout, stderr = _signal_after_first_checkpoint(tmp_path, signal.SIGINT)
+    assert rc == 130, (rc, stderr[-3000:])
+    _assert_final_checkpoint(stderr, "SIGINT")
+    assert "interrupt: finishing iteration" in stdout
+
+
+def test_sigterm_is_handled_like_sigint_and_exits_with_143(tmp_path):
+    """SIGTERM (what a scheduler or ``kill`` sends) takes the SIGINT path: the iteration in progress ends, its
+    checkpoint is written atomically and loads; the exit code is 143 (128 + SIGTERM)."""
+    rc, stdout, stderr = _signal_after_first_checkpoint(tmp_path, signal.SIGTERM)
+    assert rc == 143, (rc, stderr[-3000:])
+    _assert_final_checkpoint(stderr, "SIGTERM")
+    assert "terminate (SIGTERM): finishing iteration" in stdout
 
 
 @pytest.fixture(scope="module")
@@ -132,15 +152,15 @@ def default_sigint():
     signal.signal(signal.SIGINT, previous)
 
 
-def _sigint_in_update(runner, iteration: int, times: int):
-    """Send ``times`` SIGINTs to this process in the middle of iteration ``iteration``'s PPO update."""
+def _sigint_in_update(runner, iteration: int, times: int, sig: int = signal.SIGINT):
+    """Send ``times`` signals ``sig`` to this process in the middle of iteration ``iteration``'s PPO update."""
     update, calls = runner.alg.update, []
 
     def interrupted_update():
         calls.append(1)
         if len(calls) == iteration + 1:
             for _ in range(times):
-                os.kill(os.getpid(), signal.SIGINT)
+                os.kill(os.getpid(), sig)
                 time.sleep(0.05)  # the handler runs before the next signal
         return update()
 
@@ -173,3 +193,17 @@ def test_second_sigint_abandons_the_iteration_without_a_checkpoint(bare_env, tmp
     # a later learn() starts afresh: no leftover interrupt
     runner.learn(1)
     assert runner.current_learning_iteration == 1
+
+
+def test_sigterm_in_process_saves_the_iteration_in_progress_and_restores_the_handler(bare_env, tmp_path,
+                                                                                     default_sigint):
+    previous = signal.getsignal(signal.SIGTERM)
+    runner = _runner(bare_env, str(tmp_path))
+    runner.cfg["save_interval"] = 1000
+    _sigint_in_update(runner, iteration=1, times=1, sig=signal.SIGTERM)
+    with pytest.raises(TrainingInterrupted) as e:
+        runner.learn(50)
+    assert str(e.value) == f"stopped after iteration 1 (SIGTERM); final checkpoint {tmp_path / 'model_1.pt'}"
+    assert e.value.signum == signal.SIGTERM and e.value.exit_code == 143
+    assert read_checkpoint(e.value.checkpoint)["iter"] == 1
+    assert signal.getsignal(signal.SIGTERM) is previous
