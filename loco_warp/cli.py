@@ -89,6 +89,8 @@ def make_parser(description: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--verbose", action="store_true",
                    help="print Warp's start-up banner and one line per kernel module it compiles or loads")
+    p.add_argument("--headless", action="store_true",
+                   help="accepted for Isaac Lab command lines and ignored: loco_warp never opens a window")
     return p
 
 
@@ -294,6 +296,53 @@ def find_checkpoint(checkpoint: str | None, log_root: str, task: str) -> tuple[s
     if checkpoint:
         raise UserError(f"no model_*.pt checkpoint in '{checkpoint}'")
     raise UserError(f"no checkpoint found under {where}; train first or pass --checkpoint")
+
+
+def run_checkpoint(load_run: str | None, checkpoint: str | None, log_root: str, task: str) -> str | None:
+    """Isaac Lab's ``--load_run RUN [--checkpoint NAME]`` as the ``--checkpoint`` path :func:`find_checkpoint`
+    takes; without ``load_run``, ``checkpoint`` unchanged (today's file-or-folder path, or None).
+
+    RUN names a run folder under ``<log_root>/<task>/``: that folder if it exists, else, as Isaac Lab reads it,
+    a regular expression matched at the start of the folder names, the last of the matches in sorted order (the
+    newest, the names starting with their timestamp). NAME is a checkpoint file name in that run: the file if it
+    exists, else a regular expression matched at the start of the run's ``*.pt`` names, the highest iteration
+    of the matches. Without NAME the run folder itself (its newest loadable checkpoint). A RUN or NAME that is a
+    path, or that matches nothing, is a :class:`UserError`."""
+    if load_run is None:
+        return checkpoint
+    root = os.path.join(log_root, task)
+    if not load_run or "/" in load_run or os.sep in load_run or load_run in (".", ".."):
+        raise UserError(f"--load_run '{load_run}' must be the name of a run folder under {root}, not a path "
+                        f"(pass a path with --checkpoint instead)")
+    run = os.path.join(root, load_run)
+    if not os.path.isdir(run):
+        runs = sorted(d for d in (os.listdir(root) if os.path.isdir(root) else [])
+                      if os.path.isdir(os.path.join(root, d)) and _matches(load_run, d))
+        if not runs:
+            raise UserError(f"--load_run '{load_run}': no run folder of that name under {root}")
+        run = os.path.join(root, runs[-1])
+    if checkpoint is None:
+        return run
+    if "/" in checkpoint or os.sep in checkpoint:
+        raise UserError(f"with --load_run, --checkpoint is a checkpoint file name in the run folder (such as "
+                        f"model_10.pt), got the path '{checkpoint}'")
+    path = os.path.join(run, checkpoint)
+    if os.path.isfile(path):
+        return path
+    names = [f for f in os.listdir(run) if f.endswith(".pt") and os.path.isfile(os.path.join(run, f))]
+    found = [f for f in names if _matches(checkpoint, f)]
+    if not found:
+        held = ", ".join(sorted(names, key=lambda f: -_iteration(f))[:5]) or "no .pt files"
+        raise UserError(f"--checkpoint '{checkpoint}': no such checkpoint in run folder {run} (it holds {held})")
+    return os.path.join(run, max(found, key=_iteration))
+
+
+def _matches(pattern: str, name: str) -> bool:
+    """``re.match(pattern, name)``; a pattern that is no regular expression matches nothing."""
+    try:
+        return re.match(pattern, name) is not None
+    except re.error:
+        return False
 
 
 def run_config_of(checkpoint: str) -> dict | None:

@@ -13,6 +13,7 @@ from .cli import (
     apply_override,
     find_checkpoint,
     get_task_or_fail,
+    run_checkpoint,
     run_config_of,
     warp_compile_count,
     warp_compile_report,
@@ -298,13 +299,15 @@ def saved_model(run_cfg: dict):
 
 
 def find_trained_policy(args, task_name: str, train_cfg):
-    """Checkpoint of ``--checkpoint`` (file or run folder) or the newest run of the task; the policy settings
+    """Checkpoint of ``--checkpoint`` (file or run folder), of ``--load_run`` (with ``--checkpoint`` a file
+    name in that run; :func:`~loco_warp.cli.run_checkpoint`) or the newest run of the task; the policy settings
     saved beside it (``policy``, ``train.model`` or an old run's ``train.policy_kwargs``, ``shared_trunk``)
     replace the task's defaults and the ``--set`` ones. Returns (path, checkpoint dict, saved run config or
     None)."""
     from .validation import validate_model
 
-    path, ckpt = find_checkpoint(args.checkpoint, args.log_root, task_name)
+    checkpoint = run_checkpoint(getattr(args, "load_run", None), args.checkpoint, args.log_root, task_name)
+    path, ckpt = find_checkpoint(checkpoint, args.log_root, task_name)
     run_cfg = run_config_of(path)
     if run_cfg:
         train_cfg.policy = run_cfg.get("policy", train_cfg.policy)

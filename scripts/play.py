@@ -1,10 +1,10 @@
 """Play a trained policy headless and report episode return, distance and collisions (mean +- std).
 
-    python scripts/play.py --task thin_obstacle [--checkpoint PATH] [--episodes 10] [--num_envs 16]
-        [--max_steps N] [--video FILE.mp4|FILE.gif [--video_env 0] [--video_steps N] [--video_every 2]
-        [--video_size 320x240]] [--viewer usd FILE.usd]
+    python scripts/play.py --task thin_obstacle [--checkpoint PATH | --load_run RUN [--checkpoint NAME]]
+        [--episodes 10] [--num_envs 16] [--max_steps N] [--video FILE.mp4|FILE.gif [--video_env 0]
+        [--video_steps N] [--video_every 2] [--video_size 320x240]] [--viewer usd FILE.usd]
 
-Without --checkpoint the newest checkpoint of the newest run of the task is used. A checkpoint trained on
+Without --checkpoint or --load_run the newest checkpoint of the newest run of the task is used. A checkpoint trained on
 one task can be evaluated on another with the same observation spaces (zero-shot transfer).
 
 --video records a third-person color view following one env (ray traced, that env only) with its depth input
@@ -38,7 +38,10 @@ from loco_warp.video import UsdRecorder, VideoRecorder, check_usd_path, parse_si
 
 def main() -> None:
     p = make_parser(__doc__)
-    p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder")
+    p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder; with --load_run a "
+                   "checkpoint file name in that run (model_10.pt)")
+    p.add_argument("--load_run", default=None, metavar="RUN",
+                   help="run folder RUN under <log_root>/<task>/ (its newest checkpoint, or --checkpoint)")
     p.add_argument("--log_root", default="logs", help="where to look for the latest run")
     p.add_argument("--episodes", type=positive_int, default=10, help="episodes to evaluate")
     p.add_argument("--record", default=None, metavar="DIR", help="write depth / scene snapshots to DIR")

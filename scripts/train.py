@@ -21,6 +21,7 @@ from loco_warp.cli import (
     new_run_dir,
     non_negative_int,
     positive_int,
+    run_checkpoint,
     run_config_of,
     run_main,
 )
@@ -45,7 +46,10 @@ def main() -> None:
     p.add_argument("--log_dir", default=None, help="run folder (default logs/<task>/<timestamp>)")
     p.add_argument("--log_root", default="logs", help="root of the default run folders")
     p.add_argument("--resume", action="store_true", help="start from the latest checkpoint of this task")
-    p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder to start from")
+    p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder to start from; with "
+                   "--load_run a checkpoint file name in that run (model_10.pt)")
+    p.add_argument("--load_run", default=None, metavar="RUN",
+                   help="start from run folder RUN under <log_root>/<task>/ (its newest checkpoint, or --checkpoint)")
     p.add_argument("--keep_checkpoints", type=non_negative_int, default=5, metavar="K",
                    help="keep the newest K checkpoints of the run, delete older ones (0: keep all)")
     p.add_argument("--distributed", action="store_true",
@@ -57,8 +61,9 @@ def main() -> None:
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
     resume_path = ckpt = None
-    if args.checkpoint or args.resume:  # read and check the checkpoint before building the env
-        resume_path, ckpt = find_checkpoint(args.checkpoint, args.log_root, spec.name)
+    checkpoint = run_checkpoint(args.load_run, args.checkpoint, args.log_root, spec.name)
+    if checkpoint or args.resume:  # read and check the checkpoint before building the env
+        resume_path, ckpt = find_checkpoint(checkpoint, args.log_root, spec.name)
         saved = run_config_of(resume_path) or {}
         saved_policy = saved.get("policy")
         if saved_policy and saved_policy != train_cfg.policy:
