@@ -51,6 +51,7 @@ class LocoRunner(OnPolicyRunner):
                 is_distributed=True, gpu_world_size=self.gpu_world_size, gpu_global_rank=self.gpu_global_rank,
                 device=self.device)
             self.iteration_callbacks.append(check_ranks_in_sync)
+        self._guard_writer_start()
         self.iteration_callbacks.append(LocoRunner._check_policy_finite)
         self.iteration_callbacks.append(LocoRunner._log_rollout_health)
         self.iteration_callbacks.append(LocoRunner._stop_if_interrupted)
@@ -77,6 +78,24 @@ class LocoRunner(OnPolicyRunner):
         if str(self.device).startswith("cuda") and str(self.device) != f"cuda:{ranks.local_rank}":
             raise UserError(f"rank {ranks.rank} runs on {self.device}, expected cuda:{ranks.local_rank} (LOCAL_RANK)")
         init_process_group(ranks, str(self.device))
+
+    def _guard_writer_start(self) -> None:
+        """A W&B or Neptune writer that fails to start (rsl-rl starts it at the top of ``learn``: not logged in,
+        no network, a refused project) stops training with one line (:class:`~loco_warp.cli.UserError`)
+        instead of a traceback."""
+        logger_cfg = self.cfg.get("logger", "tensorboard")
+        if logger_cfg == "tensorboard":
+            return
+        name = logger_cfg if isinstance(logger_cfg, str) else logger_cfg.get("class_name")
+        start = self.logger.init_logging_writer
+
+        def init_logging_writer() -> None:
+            try:
+                start()
+            except Exception as e:
+                raise UserError(f"the {name} log writer did not start: {type(e).__name__}: {e}") from None
+
+        self.logger.init_logging_writer = init_logging_writer
 
     # --- checkpoints -------------------------------------------------------------------------------
     def save(self, path: str, infos: dict | None = None) -> None:

@@ -40,6 +40,10 @@ def build_configs(args, play: bool = False):
         train_cfg.policy = args.policy
     if getattr(args, "max_iterations", None) is not None:
         train_cfg.max_iterations = args.max_iterations
+    if getattr(args, "logger", None):
+        train_cfg.logger = args.logger
+    if getattr(args, "log_project_name", None):  # as Isaac Lab: the project of either service
+        train_cfg.wandb_project = train_cfg.neptune_project = args.log_project_name
     for assignment in getattr(args, "set", []) or []:
         for one in _legacy_override(assignment):
             apply_override({"env": env_cfg, "train": train_cfg}, one)
@@ -89,6 +93,33 @@ def _legacy_override(assignment: str) -> list[str]:
     print(f"warning: --set {path} is deprecated; use --set {' '.join(new) or 'train.model.<field>=...'}",
           file=sys.stderr, flush=True)
     return new
+
+
+NEPTUNE_ENV = ("NEPTUNE_API_TOKEN", "NEPTUNE_USERNAME")
+"""Environment variables rsl-rl's Neptune writer reads its credentials from."""
+
+
+def check_log_writer(train_cfg) -> None:
+    """A one-line :class:`UserError` when the writer of ``train.logger`` cannot start for want of its package
+    (``wandb``, ``neptune``: the modules rsl-rl's writers import) or, for Neptune, of its credentials
+    (:data:`NEPTUNE_ENV`). Nothing for tensorboard. Call before the env is built."""
+    import importlib
+
+    logger = train_cfg.logger
+    if logger == "tensorboard":
+        return
+    try:
+        importlib.import_module(logger)
+    except ImportError:
+        raise UserError(f"--logger {logger} needs the {logger} package: pip install 'loco_warp[{logger}]' (or pip "
+                        f"install {logger})") from None
+    if logger == "neptune":
+        missing = [v for v in NEPTUNE_ENV if not os.environ.get(v)]
+        if missing:
+            raise UserError(f"--logger neptune needs {' and '.join(missing)} in the environment")
+    project = train_cfg.wandb_project if logger == "wandb" else train_cfg.neptune_project
+    if not project.strip():
+        raise UserError(f"--logger {logger} needs a project name: --log_project_name NAME")
 
 
 def make_env(env_cfg):

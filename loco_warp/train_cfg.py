@@ -241,13 +241,37 @@ class TrainCfg:
     init_at_random_ep_len: bool = True
     """Start with random episode lengths so time-outs are spread out."""
     logger: str = "tensorboard"
-    """rsl-rl log writer."""
+    """rsl-rl log writer, one of :data:`LOGGERS` (``--logger``): "tensorboard", "wandb" (Weights & Biases;
+    ``pip install loco_warp[wandb]``, then ``wandb login``) or "neptune" (``pip install loco_warp[neptune]``,
+    with NEPTUNE_API_TOKEN and NEPTUNE_USERNAME set). The W&B and Neptune writers write the tensorboard files
+    too, so plot.py and evaluate.py read every run."""
+    wandb_project: str = "loco_warp"
+    """W&B project of the runs logged with ``logger="wandb"`` (``--log_project_name``)."""
+    neptune_project: str = "loco_warp"
+    """Neptune project (under NEPTUNE_USERNAME) of the runs logged with ``logger="neptune"``
+    (``--log_project_name``)."""
     torch_memory_fraction: float = 1.0
     """Share of the GPU's memory PyTorch may keep (``torch.cuda.set_per_process_memory_fraction``), in (0, 1];
     1.0 = no cap. A cap leaves room for the temporaries Warp's captured simulation graphs allocate at every
     launch, at a cost in update speed (docs/design.md#gpu-memory-cap)."""
     ppo: PPOCfg = field(default_factory=PPOCfg)
     """PPO hyper-parameters."""
+
+
+LOGGERS = ("tensorboard", "wandb", "neptune")
+"""Values of :attr:`TrainCfg.logger`."""
+
+LOG_WRITERS = {"wandb": "WandbLogWriter", "neptune": "NeptuneLogWriter"}
+"""rsl-rl's writer class (``rsl_rl.utils``) of each logger other than tensorboard."""
+
+
+def writer_cfg(cfg: TrainCfg) -> str | dict:
+    """rsl-rl's ``train_cfg["logger"]``: "tensorboard", or ``{"class_name": <writer>, "project_name": <project>}``
+    for W&B and Neptune (rsl-rl's ``Logger`` constructs the writer with these as its arguments)."""
+    if cfg.logger not in LOG_WRITERS:
+        return cfg.logger
+    project = cfg.wandb_project if cfg.logger == "wandb" else cfg.neptune_project
+    return {"class_name": LOG_WRITERS[cfg.logger], "project_name": project}
 
 
 def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
@@ -263,7 +287,9 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
         "num_steps_per_env": cfg.num_steps_per_env,
         "save_interval": cfg.save_interval,
         "run_name": run_name,
-        "logger": cfg.logger,
+        "logger": writer_cfg(cfg),
+        "wandb_project": cfg.wandb_project,
+        "neptune_project": cfg.neptune_project,
         "check_for_nan": True,
         "obs_groups": {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]},
         "algorithm": {

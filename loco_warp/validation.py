@@ -28,7 +28,7 @@ from typing import Any
 
 from .cli import UserError
 from .config import CameraCfg, DomainRandCfg, EnvCfg, FaultCfg, ObstacleCfg, SimCfg, TerminationCfg, TerrainCfg
-from .train_cfg import SCAN_IMPLS, ExperimentalScanCfg, ModelCfg, PPOCfg, ScanCfg, TrainCfg
+from .train_cfg import LOGGERS, SCAN_IMPLS, ExperimentalScanCfg, ModelCfg, PPOCfg, ScanCfg, TrainCfg
 
 
 @dataclass(frozen=True)
@@ -150,8 +150,9 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     ScanCfg: {"impl": OneOf(lambda: SCAN_IMPLS), "block": Bound(1, 1024), "chunk": AT_LEAST_ONE},
     ExperimentalScanCfg: {"reduce": OneOf(_reductions), "state_split": OneOf(_state_splits),
                           "max_registers": Bound(32, 255)},
-    TrainCfg: {"policy": OneOf(_policies), "num_steps_per_env": AT_LEAST_ONE, "max_iterations": AT_LEAST_ONE,
-               "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": NOISE_STD},
+    TrainCfg: {"policy": OneOf(_policies), "logger": OneOf(lambda: LOGGERS), "num_steps_per_env": AT_LEAST_ONE,
+               "max_iterations": AT_LEAST_ONE, "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO,
+               "init_noise_std": NOISE_STD},
 }
 """Per-class, per-field limits beyond the type: a :class:`Bound` for numbers (each element of a tuple) or a
 :class:`OneOf` for names. Entries for fields a class does not have are ignored (tests keep the table current)."""

@@ -29,12 +29,14 @@ from loco_warp.distributed import backend_for, ranks_from_env, setup_rank
 from loco_warp.runner import (
     TrainingInterrupted,
     build_configs,
+    check_log_writer,
     load_into_runner,
     make_env,
     make_runner,
     save_run_config,
     saved_activation,
 )
+from loco_warp.train_cfg import LOGGERS
 
 
 def main() -> None:
@@ -52,12 +54,17 @@ def main() -> None:
                    help="start from run folder RUN under <log_root>/<task>/ (its newest checkpoint, or --checkpoint)")
     p.add_argument("--keep_checkpoints", type=non_negative_int, default=5, metavar="K",
                    help="keep the newest K checkpoints of the run, delete older ones (0: keep all)")
+    p.add_argument("--logger", choices=LOGGERS, default=None,
+                   help="log writer (train.logger; default tensorboard); wandb and neptune also write tensorboard")
+    p.add_argument("--log_project_name", default=None, metavar="NAME",
+                   help="W&B / Neptune project (train.wandb_project, train.neptune_project; default loco_warp)")
     p.add_argument("--distributed", action="store_true",
                    help="one process per GPU under torchrun; --num_envs is per GPU, rank r seeds seed + r")
     args = p.parse_args()
 
     ranks = ranks_from_env(args.distributed)
     spec, env_cfg, train_cfg = build_configs(args)
+    check_log_writer(train_cfg)
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
     resume_path = ckpt = None
