@@ -168,7 +168,37 @@ def make_runner(env, train_cfg, log_dir: str | None, run_name: str = "", keep_ch
     rsl_cfg = to_rsl_rl(train_cfg, env.num_envs, run_name)
     torch.manual_seed(int(getattr(env.cfg, "seed", 0)))
     runner = loco_runner_class()(env, rsl_cfg, log_dir=log_dir, device=env.device, keep_checkpoints=keep_checkpoints)
+    log_git_state(runner)
     return runner, rsl_cfg
+
+
+def git_work_tree(path: str) -> str | None:
+    """The work tree of the git repository holding ``path`` (searching its parents; a worktree counts), or None
+    when there is none, it has no commit yet, or git cannot be run."""
+    try:
+        import git
+
+        repo = git.Repo(path, search_parent_directories=True)
+        repo.head.commit  # noqa: B018  (raises without a commit)
+        return repo.working_dir
+    except Exception:
+        return None
+
+
+def log_git_state(runner) -> None:
+    """Have rsl-rl's logger save the git state of this code with the run: when training starts it writes
+    ``<run>/git/<work tree folder>.diff`` (the commit, ``git status`` and the diff against it) for the
+    repository of the loco_warp package and, as rsl-rl does anyway, of rsl-rl. Code that is not in a git
+    repository is left out quietly (rsl-rl would print a line for it), and so is code installed as a package
+    (under site-packages or dist-packages: a git repository above it, such as a pyenv clone, is not its own).
+    Nothing without a run folder."""
+    logger = runner.logger
+    if logger.log_dir is None or getattr(logger, "disable_logs", False):
+        return
+    paths = [*logger.git_status_repos, os.path.dirname(os.path.abspath(__file__))]
+    installed = {"site-packages", "dist-packages"}
+    logger.git_status_repos = [p for p in paths if not installed & set(os.path.abspath(p).split(os.sep))
+                               and git_work_tree(p)]
 
 
 def is_out_of_memory(e: BaseException) -> bool:

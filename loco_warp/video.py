@@ -1,11 +1,13 @@
-"""Recording a rollout of play.py: a third-person video of one env, and a time-sampled USD of all envs.
+"""Recording a rollout of play.py or of training: a third-person video of one env, and a time-sampled USD of
+all envs.
 
 * :class:`VideoRecorder` renders a color view that follows one env with Newton's ray-traced ``SensorCamera``
   (the camera of :mod:`loco_warp.snapshot`'s ``third_person.png``: 2.5 m behind, 1.2 m left and 1.5 m above the
   base, looking 3 m ahead of it), only that env's world, one view per frame. The env's policy depth input (the
   newest frame of the ``depth`` observation stack, white = far) is an inset in the top-right corner and its
   distance walked and collision count are written on the frame. MP4 is encoded by imageio-ffmpeg (libx264),
-  GIF by Pillow.
+  GIF by Pillow. :class:`TrainingVideo` records clips of it every N control steps of training (train.py
+  ``--video``).
 * :class:`UsdRecorder` hands the rollout to Newton's ``newton.viewer.ViewerUSD``: robots and ground from the
   model, obstacles logged as box instances (their poses and sizes change at every reset, which the viewer's
   copy of the model would not follow), one time sample per control step.
@@ -15,6 +17,8 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
+import tempfile
 import time
 
 import numpy as np
@@ -76,43 +80,39 @@ def chase_camera_transform(base_pos: np.ndarray) -> wp.transformf:
     return wp.transformf(wp.vec3f(*eye.tolist()), q)
 
 
+def mp4_available() -> bool:
+    """Whether MP4 can be encoded here (imageio with imageio-ffmpeg)."""
+    try:
+        import imageio.v2  # noqa: F401
+        import imageio_ffmpeg  # noqa: F401  (the FFMPEG plugin needs it)
+    except ImportError:
+        return False
+    return True
+
+
 class VideoRecorder:
     """Frames of env ``env_id``: one at the start, then one after every ``every``-th control step.
 
     ``max_frames=None`` records until the followed env's first episode ends (:attr:`done` is then set and later
     steps are ignored); otherwise exactly ``max_frames`` frames, through resets. Call :meth:`close` to finish
-    the file."""
+    the file; :meth:`start` then begins another one with the same camera. With ``staged=True`` a file is
+    written in the system's temp folder and moved to ``path`` when it is finished, so a file at ``path`` is
+    always complete."""
 
     def __init__(self, env, path: str, env_id: int = 0, size: tuple[int, int] = (320, 240), every: int = 2,
-                 max_frames: int | None = None):
+                 max_frames: int | None = None, staged: bool = False):
         from newton.sensors import SensorCamera
 
-        self.format = video_format(path)
         if not 0 <= env_id < env.num_envs:
             raise UserError(f"--video_env {env_id} is out of range: the run has {env.num_envs} envs (0-"
                             f"{env.num_envs - 1})")
-        self.env, self.path, self.env_id, self.every, self.max_frames = env, path, env_id, every, max_frames
+        self.env, self.env_id, self.every, self.staged = env, env_id, every, staged
         self.width, self.height = w, h = size
-        if self.format == ".mp4" and (w % 2 or h % 2):
-            raise UserError(f"--video_size {w}x{h}: MP4 (yuv420p) needs an even width and height")
         self.fps = 1.0 / (env.control_dt * every)
-        self.frames = 0
-        self.seconds = 0.0
-        """Time spent rendering, annotating and encoding frames [s]."""
-        self.done = False
         self._writer = None
         self._gif: list = []
-        if self.format == ".mp4":
-            try:
-                import imageio.v2 as iio
-                import imageio_ffmpeg  # noqa: F401  (the FFMPEG plugin needs it)
-            except ImportError:
-                raise UserError("MP4 video needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg") \
-                    from None
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        if self.format == ".mp4":
-            self._writer = iio.get_writer(path, format="FFMPEG", mode="I", fps=self.fps, codec="libx264",
-                                          pixelformat="yuv420p", quality=7, macro_block_size=2)
+        self._file = self.path = None
+        self.start(path, max_frames)
 
         self.camera = SensorCamera(env.sim.model, load_textures=False)
         self.camera.create_default_light(enable_shadows=False)
@@ -124,6 +124,31 @@ class VideoRecorder:
         self.cam_xf = wp.empty(1, dtype=wp.transformf, device=dev)
         self.inset = max(32, min(w, h) // 3)
         self._font = None
+
+    def start(self, path: str, max_frames: int | None = None) -> None:
+        """Finish the current file (if any) and begin ``path`` (.mp4 or .gif) with no frames yet."""
+        self.close()
+        fmt = video_format(path)
+        w, h = self.width, self.height
+        if fmt == ".mp4" and (w % 2 or h % 2):
+            raise UserError(f"--video_size {w}x{h}: MP4 (yuv420p) needs an even width and height")
+        if fmt == ".mp4" and not mp4_available():
+            raise UserError("MP4 video needs imageio and imageio-ffmpeg: pip install imageio imageio-ffmpeg")
+        self.format, self.path, self.max_frames = fmt, path, max_frames
+        self.frames = 0
+        self.seconds = 0.0
+        """Time spent rendering, annotating and encoding the frames of this file [s]."""
+        self.done = False
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        self._file = path
+        if self.staged:
+            fd, self._file = tempfile.mkstemp(suffix=fmt, prefix="loco_warp_clip_")
+            os.close(fd)
+        if fmt == ".mp4":
+            import imageio.v2 as iio
+
+            self._writer = iio.get_writer(self._file, format="FFMPEG", mode="I", fps=self.fps, codec="libx264",
+                                          pixelformat="yuv420p", quality=7, macro_block_size=2)
 
     # ------------------------------------------------------------------------------------------
     def render_color(self) -> np.ndarray:
@@ -184,13 +209,102 @@ class VideoRecorder:
             self.capture(obs, step * self.env.control_dt)
 
     def close(self) -> None:
+        """Finish the current file (a GIF of no frames is not written); calling it again does nothing."""
         if self._writer is not None:
             self._writer.close()
             self._writer = None
         elif self._gif:
             ms = 1000.0 * self.env.control_dt * self.every
-            self._gif[0].save(self.path, save_all=True, append_images=self._gif[1:], duration=ms, loop=0)
+            self._gif[0].save(self._file, format="GIF", save_all=True, append_images=self._gif[1:], duration=ms,
+                              loop=0)
             self._gif = []
+        else:
+            if self._file is not None and self._file != self.path and os.path.exists(self._file):
+                os.remove(self._file)  # the staged file of no frames
+            return
+        if self._file != self.path:
+            shutil.move(self._file, self.path)
+
+
+def clip_format(size: tuple[int, int]) -> str:
+    """The format of :class:`TrainingVideo`'s clips of ``size`` (width, height): ".mp4", or ".gif" where MP4
+    cannot be encoded (:func:`mp4_available`). A :class:`UserError` for an MP4 of odd width or height."""
+    if not mp4_available():
+        return ".gif"
+    w, h = size
+    if w % 2 or h % 2:
+        raise UserError(f"--video_size {w}x{h}: MP4 (yuv420p) needs an even width and height")
+    return ".mp4"
+
+
+class TrainingVideo:
+    """Clips of one env while training runs (train.py ``--video``): every ``interval`` control steps a clip of
+    ``length`` frames, one per control step, the first showing the state at the step the clip starts, written
+    to ``<folder>/step_<N>.mp4`` (``.gif`` where MP4 cannot be encoded, :func:`mp4_available`). N counts the
+    env's control steps (``env.common_step_counter``; a resumed run counts on from its checkpoint) and a clip
+    starts at every N that is a multiple of ``interval`` while no clip is being recorded. Only the frames of a
+    clip are rendered; other steps cost one counter check. Each clip appears under its name when it is complete
+    (:class:`VideoRecorder` ``staged``): rsl-rl's W&B and Neptune writers upload every ``*.mp4`` of the run
+    folder once, when they first see it.
+
+    :meth:`attach` wraps ``env.step`` of this env instance (rsl-rl's runner calls it); :meth:`close` finishes a
+    clip in progress (shorter) and puts ``env.step`` back."""
+
+    def __init__(self, env, folder: str, interval: int, length: int, size: tuple[int, int] = (320, 240),
+                 env_id: int = 0):
+        self.env, self.folder, self.interval, self.length = env, folder, interval, length
+        self.size, self.env_id = size, env_id
+        self.ext = clip_format(size)
+        self.recorder: VideoRecorder | None = None
+        self.clips: list[str] = []
+        """Clips written so far (paths)."""
+        self._step = None
+        self._recording = False
+        self._clip_start = 0
+
+    def attach(self) -> None:
+        """Record from the next ``env.step`` on."""
+        self._step = self.env.step
+        self.env.step = self.step
+
+    def step(self, actions):
+        """``env.step``, with a clip begun before it or a frame captured after it when one is due."""
+        env = self.env
+        if not self._recording and env.common_step_counter % self.interval == 0:
+            self._begin(env.common_step_counter)
+        obs, rewards, dones, extras = self._step(actions)
+        if self._recording:
+            self.recorder.capture(obs, (env.common_step_counter - self._clip_start) * env.control_dt)
+            if self.recorder.done:
+                self._finish()
+        return obs, rewards, dones, extras
+
+    def _begin(self, step: int) -> None:
+        path = os.path.join(self.folder, f"step_{step}{self.ext}")
+        if self.recorder is None:  # the camera is made once, at the first clip
+            self.recorder = VideoRecorder(self.env, path, env_id=self.env_id, size=self.size, every=1,
+                                          max_frames=self.length, staged=True)
+        else:
+            self.recorder.start(path, max_frames=self.length)
+        self._recording, self._clip_start = True, step
+        self.recorder.capture(self.env.get_observations(), 0.0)
+        if self.recorder.done:  # a clip of one frame
+            self._finish()
+
+    def _finish(self) -> None:
+        r = self.recorder
+        r.close()
+        self._recording = False
+        self.clips.append(r.path)
+        print(f"video: wrote {r.path} ({r.frames} frames, {r.width}x{r.height}, {r.fps:g} fps, "
+              f"{1000 * r.seconds / max(1, r.frames):.0f} ms a frame)", flush=True)
+
+    def close(self) -> None:
+        if self._recording:
+            self._finish()
+        if self._step is not None:
+            del self.env.step  # the instance attribute: the class's method again
+            self._step = None
 
 
 def _rollout_viewer_usd_class():

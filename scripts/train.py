@@ -37,6 +37,7 @@ from loco_warp.runner import (
     saved_activation,
 )
 from loco_warp.train_cfg import LOGGERS
+from loco_warp.video import TrainingVideo, clip_format, parse_size
 
 
 def main() -> None:
@@ -58,6 +59,14 @@ def main() -> None:
                    help="log writer (train.logger; default tensorboard); wandb and neptune also write tensorboard")
     p.add_argument("--log_project_name", default=None, metavar="NAME",
                    help="W&B / Neptune project (train.wandb_project, train.neptune_project; default loco_warp)")
+    p.add_argument("--video", action="store_true",
+                   help="record clips of env 0 into <run>/videos/step_<N>.mp4 (.gif without imageio-ffmpeg)")
+    p.add_argument("--video_interval", type=positive_int, default=2000, metavar="N",
+                   help="with --video: a clip starts every N control steps (of all envs at once)")
+    p.add_argument("--video_length", type=positive_int, default=200, metavar="T",
+                   help="with --video: frames per clip, one per control step")
+    p.add_argument("--video_size", type=parse_size, default=(320, 240), metavar="WxH",
+                   help="with --video: frame size")
     p.add_argument("--distributed", action="store_true",
                    help="one process per GPU under torchrun; --num_envs is per GPU, rank r seeds seed + r")
     args = p.parse_args()
@@ -65,6 +74,7 @@ def main() -> None:
     ranks = ranks_from_env(args.distributed)
     spec, env_cfg, train_cfg = build_configs(args)
     check_log_writer(train_cfg)
+    clip_ext = clip_format(args.video_size) if args.video else None
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
     resume_path = ckpt = None
@@ -116,11 +126,22 @@ def main() -> None:
                             "num_envs_per_rank": env.num_envs, "seed_of_rank_0": env_cfg.seed})
     where = env.device if ranks is None else f"each of {ranks.world_size} ranks ({backend_for(env_cfg.device)})"
     print(f"task {spec.name} | {env.num_envs} envs on {where} | policy {train_cfg.policy} | logs {log_dir}")
+    video = None
+    if clip_ext and main_rank:
+        video = TrainingVideo(env, os.path.join(log_dir, "videos"), args.video_interval, args.video_length,
+                              size=args.video_size)
+        gif = " (GIF: imageio-ffmpeg is not installed)" if clip_ext == ".gif" else ""
+        print(f"video: a clip of {args.video_length} steps of env 0 every {args.video_interval} steps into "
+              f"{os.path.join(log_dir, 'videos')}{gif}")
+        video.attach()
     try:
         runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
     except TrainingInterrupted as e:  # Ctrl-C / SIGTERM: the iteration in progress finished and was saved
         print(f"interrupted: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
         sys.exit(e.exit_code)  # 130 (SIGINT) or 143 (SIGTERM)
+    finally:
+        if video is not None:
+            video.close()  # a clip in progress is finished, shorter
 
 
 if __name__ == "__main__":
