@@ -1,10 +1,15 @@
 """Train a policy with rsl-rl's PPO on a registered task.
 
     python scripts/train.py --task thin_obstacle --num_envs 64 [--policy mamba] [--max_iterations N]
+        [--resume | --checkpoint PATH | --load_run RUN [--checkpoint NAME]]
+        [--video [--video_interval N] [--video_length T]] [--logger tensorboard|wandb|neptune]
+        [--log_project_name NAME]
     torchrun --nproc_per_node 2 scripts/train.py --task thin_obstacle --num_envs 4096 --distributed
 
 With ``--distributed`` every process (one per GPU) trains ``--num_envs`` envs of its own; rank 0 logs and
-checkpoints (loco_warp/distributed.py).
+checkpoints (loco_warp/distributed.py). Ctrl-C (SIGINT) or SIGTERM finishes the iteration in progress, writes
+its checkpoint and exits with 130 or 143. ``--video`` records a clip of env 0 (the play.py view) every N control
+steps into ``<run>/videos/``; the git state of the code goes to ``<run>/git/``.
 """
 
 from __future__ import annotations
