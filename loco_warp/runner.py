@@ -111,8 +111,8 @@ def check_log_writer(train_cfg) -> None:
     try:
         importlib.import_module(logger)
     except ImportError:
-        raise UserError(f"--logger {logger} needs the {logger} package: pip install 'loco_warp[{logger}]' (or pip "
-                        f"install {logger})") from None
+        raise UserError(f"--logger {logger} needs the {logger} package: pip install {logger} (or pip install -e "
+                        f"\".[{logger}]\" in the checkout)") from None
     if logger == "neptune":
         missing = [v for v in NEPTUNE_ENV if not os.environ.get(v)]
         if missing:

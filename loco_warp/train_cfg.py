@@ -242,8 +242,8 @@ class TrainCfg:
     """Start with random episode lengths so time-outs are spread out."""
     logger: str = "tensorboard"
     """rsl-rl log writer, one of :data:`LOGGERS` (``--logger``): "tensorboard", "wandb" (Weights & Biases;
-    ``pip install loco_warp[wandb]``, then ``wandb login``) or "neptune" (``pip install loco_warp[neptune]``,
-    with NEPTUNE_API_TOKEN and NEPTUNE_USERNAME set). The W&B and Neptune writers write the tensorboard files
+    ``pip install -e ".[wandb]"``, then ``wandb login``) or "neptune" (``pip install -e ".[neptune]"``, with
+    NEPTUNE_API_TOKEN and NEPTUNE_USERNAME set). The W&B and Neptune writers write the tensorboard files
     too, so plot.py and evaluate.py read every run."""
     wandb_project: str = "loco_warp"
     """W&B project of the runs logged with ``logger="wandb"`` (``--log_project_name``)."""

@@ -166,7 +166,7 @@ def test_a_writer_that_does_not_start_is_one_line(tmp_path, monkeypatch, capsys)
 
 
 @pytest.mark.parametrize(("args", "env", "needles"), [
-    (["--logger", "wandb"], {}, ["--logger wandb needs the wandb package", "loco_warp[wandb]"]),
+    (["--logger", "wandb"], {}, ["--logger wandb needs the wandb package", "pip install wandb", '".[wandb]"']),
     (["--set", "train.logger=neptune"], {}, ["--logger neptune needs the neptune package"]),
     (["--logger", "neptune"], {"neptune": types.ModuleType("neptune")}, ["NEPTUNE_API_TOKEN and NEPTUNE_USERNAME"]),
     (["--logger", "comet"], {}, ["--logger", "invalid choice: 'comet'"]),
