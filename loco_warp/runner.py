@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import signal
 import sys
 
 from .cli import (
@@ -12,6 +13,7 @@ from .cli import (
     apply_override,
     find_checkpoint,
     get_task_or_fail,
+    run_checkpoint,
     run_config_of,
     warp_compile_count,
     warp_compile_report,
@@ -38,6 +40,10 @@ def build_configs(args, play: bool = False):
         train_cfg.policy = args.policy
     if getattr(args, "max_iterations", None) is not None:
         train_cfg.max_iterations = args.max_iterations
+    if getattr(args, "logger", None):
+        train_cfg.logger = args.logger
+    if getattr(args, "log_project_name", None):  # as Isaac Lab: the project of either service
+        train_cfg.wandb_project = train_cfg.neptune_project = args.log_project_name
     for assignment in getattr(args, "set", []) or []:
         for one in _legacy_override(assignment):
             apply_override({"env": env_cfg, "train": train_cfg}, one)
@@ -89,6 +95,33 @@ def _legacy_override(assignment: str) -> list[str]:
     return new
 
 
+NEPTUNE_ENV = ("NEPTUNE_API_TOKEN", "NEPTUNE_USERNAME")
+"""Environment variables rsl-rl's Neptune writer reads its credentials from."""
+
+
+def check_log_writer(train_cfg) -> None:
+    """A one-line :class:`UserError` when the writer of ``train.logger`` cannot start for want of its package
+    (``wandb``, ``neptune``: the modules rsl-rl's writers import) or, for Neptune, of its credentials
+    (:data:`NEPTUNE_ENV`). Nothing for tensorboard. Call before the env is built."""
+    import importlib
+
+    logger = train_cfg.logger
+    if logger == "tensorboard":
+        return
+    try:
+        importlib.import_module(logger)
+    except ImportError:
+        raise UserError(f"--logger {logger} needs the {logger} package: pip install {logger} (or pip install -e "
+                        f"\".[{logger}]\" in the checkout)") from None
+    if logger == "neptune":
+        missing = [v for v in NEPTUNE_ENV if not os.environ.get(v)]
+        if missing:
+            raise UserError(f"--logger neptune needs {' and '.join(missing)} in the environment")
+    project = train_cfg.wandb_project if logger == "wandb" else train_cfg.neptune_project
+    if not project.strip():
+        raise UserError(f"--logger {logger} needs a project name: --log_project_name NAME")
+
+
 def make_env(env_cfg):
     import robots
 
@@ -135,7 +168,37 @@ def make_runner(env, train_cfg, log_dir: str | None, run_name: str = "", keep_ch
     rsl_cfg = to_rsl_rl(train_cfg, env.num_envs, run_name)
     torch.manual_seed(int(getattr(env.cfg, "seed", 0)))
     runner = loco_runner_class()(env, rsl_cfg, log_dir=log_dir, device=env.device, keep_checkpoints=keep_checkpoints)
+    log_git_state(runner)
     return runner, rsl_cfg
+
+
+def git_work_tree(path: str) -> str | None:
+    """The work tree of the git repository holding ``path`` (searching its parents; a worktree counts), or None
+    when there is none, it has no commit yet, or git cannot be run."""
+    try:
+        import git
+
+        repo = git.Repo(path, search_parent_directories=True)
+        repo.head.commit  # noqa: B018  (raises without a commit)
+        return repo.working_dir
+    except Exception:
+        return None
+
+
+def log_git_state(runner) -> None:
+    """Have rsl-rl's logger save the git state of this code with the run: when training starts it writes
+    ``<run>/git/<work tree folder>.diff`` (the commit, ``git status`` and the diff against it) for the
+    repository of the loco_warp package and, as rsl-rl does anyway, of rsl-rl. Code that is not in a git
+    repository is left out quietly (rsl-rl would print a line for it), and so is code installed as a package
+    (under site-packages or dist-packages: a git repository above it, such as a pyenv clone, is not its own).
+    Nothing without a run folder."""
+    logger = runner.logger
+    if logger.log_dir is None or getattr(logger, "disable_logs", False):
+        return
+    paths = [*logger.git_status_repos, os.path.dirname(os.path.abspath(__file__))]
+    installed = {"site-packages", "dist-packages"}
+    logger.git_status_repos = [p for p in paths if not installed & set(os.path.abspath(p).split(os.sep))
+                               and git_work_tree(p)]
 
 
 def is_out_of_memory(e: BaseException) -> bool:
@@ -152,17 +215,26 @@ def is_out_of_memory(e: BaseException) -> bool:
 
 
 class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C (SIGINT) stopped :meth:`~loco_warp.loco_runner.LocoRunner.learn`; the message is one line saying
-    where (``checkpoint``: the final checkpoint written, or None). A KeyboardInterrupt, so callers that do not
-    know it treat it as one; scripts/train.py prints it and exits with code 130."""
+    """Ctrl-C (SIGINT) or SIGTERM stopped :meth:`~loco_warp.loco_runner.LocoRunner.learn`; the message is one
+    line saying where (``checkpoint``: the final checkpoint written, or None; ``signum``: the signal that
+    stopped it, the second one when a second abandoned the iteration). A KeyboardInterrupt, so callers that do
+    not know it treat it as one; scripts/train.py prints it and exits with :attr:`exit_code` (130 for SIGINT,
+    143 for SIGTERM)."""
 
-    def __init__(self, message: str, checkpoint: str | None = None):
+    def __init__(self, message: str, checkpoint: str | None = None, signum: int = signal.SIGINT):
         super().__init__(message)
         self.checkpoint = checkpoint
+        self.signum = signal.Signals(signum)
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal number, as a shell reports a process that the signal ended."""
+        return 128 + int(self.signum)
 
 
 class _StopAfterIteration(BaseException):
-    """Raised by the interrupt check after the iteration that saw Ctrl-C, once its checkpoint is written."""
+    """Raised by the interrupt check after the iteration that saw Ctrl-C or SIGTERM, once its checkpoint is
+    written."""
 
     def __init__(self, iteration: int, checkpoint: str | None):
         super().__init__(iteration, checkpoint)
@@ -296,13 +368,15 @@ def saved_model(run_cfg: dict):
 
 
 def find_trained_policy(args, task_name: str, train_cfg):
-    """Checkpoint of ``--checkpoint`` (file or run folder) or the newest run of the task; the policy settings
+    """Checkpoint of ``--checkpoint`` (file or run folder), of ``--load_run`` (with ``--checkpoint`` a file
+    name in that run; :func:`~loco_warp.cli.run_checkpoint`) or the newest run of the task; the policy settings
     saved beside it (``policy``, ``train.model`` or an old run's ``train.policy_kwargs``, ``shared_trunk``)
     replace the task's defaults and the ``--set`` ones. Returns (path, checkpoint dict, saved run config or
     None)."""
     from .validation import validate_model
 
-    path, ckpt = find_checkpoint(args.checkpoint, args.log_root, task_name)
+    checkpoint = run_checkpoint(getattr(args, "load_run", None), args.checkpoint, args.log_root, task_name)
+    path, ckpt = find_checkpoint(checkpoint, args.log_root, task_name)
     run_cfg = run_config_of(path)
     if run_cfg:
         train_cfg.policy = run_cfg.get("policy", train_cfg.policy)

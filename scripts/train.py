@@ -1,10 +1,15 @@
 """Train a policy with rsl-rl's PPO on a registered task.
 
     python scripts/train.py --task thin_obstacle --num_envs 64 [--policy mamba] [--max_iterations N]
+        [--resume | --checkpoint PATH | --load_run RUN [--checkpoint NAME]]
+        [--video [--video_interval N] [--video_length T]] [--logger tensorboard|wandb|neptune]
+        [--log_project_name NAME]
     torchrun --nproc_per_node 2 scripts/train.py --task thin_obstacle --num_envs 4096 --distributed
 
 With ``--distributed`` every process (one per GPU) trains ``--num_envs`` envs of its own; rank 0 logs and
-checkpoints (loco_warp/distributed.py).
+checkpoints (loco_warp/distributed.py). Ctrl-C (SIGINT) or SIGTERM finishes the iteration in progress, writes
+its checkpoint and exits with 130 or 143. ``--video`` records a clip of env 0 (the play.py view) every N control
+steps into ``<run>/videos/``; the git state of the code goes to ``<run>/git/``.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from loco_warp.cli import (
     new_run_dir,
     non_negative_int,
     positive_int,
+    run_checkpoint,
     run_config_of,
     run_main,
 )
@@ -28,12 +34,15 @@ from loco_warp.distributed import backend_for, ranks_from_env, setup_rank
 from loco_warp.runner import (
     TrainingInterrupted,
     build_configs,
+    check_log_writer,
     load_into_runner,
     make_env,
     make_runner,
     save_run_config,
     saved_activation,
 )
+from loco_warp.train_cfg import LOGGERS
+from loco_warp.video import TrainingVideo, clip_format, parse_size
 
 
 def main() -> None:
@@ -45,20 +54,38 @@ def main() -> None:
     p.add_argument("--log_dir", default=None, help="run folder (default logs/<task>/<timestamp>)")
     p.add_argument("--log_root", default="logs", help="root of the default run folders")
     p.add_argument("--resume", action="store_true", help="start from the latest checkpoint of this task")
-    p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder to start from")
+    p.add_argument("--checkpoint", default=None, help="checkpoint file or run folder to start from; with "
+                   "--load_run a checkpoint file name in that run (model_10.pt)")
+    p.add_argument("--load_run", default=None, metavar="RUN",
+                   help="start from run folder RUN under <log_root>/<task>/ (its newest checkpoint, or --checkpoint)")
     p.add_argument("--keep_checkpoints", type=non_negative_int, default=5, metavar="K",
                    help="keep the newest K checkpoints of the run, delete older ones (0: keep all)")
+    p.add_argument("--logger", choices=LOGGERS, default=None,
+                   help="log writer (train.logger; default tensorboard); wandb and neptune also write tensorboard")
+    p.add_argument("--log_project_name", default=None, metavar="NAME",
+                   help="W&B / Neptune project (train.wandb_project, train.neptune_project; default loco_warp)")
+    p.add_argument("--video", action="store_true",
+                   help="record clips of env 0 into <run>/videos/step_<N>.mp4 (.gif without imageio-ffmpeg)")
+    p.add_argument("--video_interval", type=positive_int, default=2000, metavar="N",
+                   help="with --video: a clip starts every N control steps (of all envs at once)")
+    p.add_argument("--video_length", type=positive_int, default=200, metavar="T",
+                   help="with --video: frames per clip, one per control step")
+    p.add_argument("--video_size", type=parse_size, default=(320, 240), metavar="WxH",
+                   help="with --video: frame size")
     p.add_argument("--distributed", action="store_true",
                    help="one process per GPU under torchrun; --num_envs is per GPU, rank r seeds seed + r")
     args = p.parse_args()
 
     ranks = ranks_from_env(args.distributed)
     spec, env_cfg, train_cfg = build_configs(args)
+    check_log_writer(train_cfg)
+    clip_ext = clip_format(args.video_size) if args.video else None
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
     resume_path = ckpt = None
-    if args.checkpoint or args.resume:  # read and check the checkpoint before building the env
-        resume_path, ckpt = find_checkpoint(args.checkpoint, args.log_root, spec.name)
+    checkpoint = run_checkpoint(args.load_run, args.checkpoint, args.log_root, spec.name)
+    if checkpoint or args.resume:  # read and check the checkpoint before building the env
+        resume_path, ckpt = find_checkpoint(checkpoint, args.log_root, spec.name)
         saved = run_config_of(resume_path) or {}
         saved_policy = saved.get("policy")
         if saved_policy and saved_policy != train_cfg.policy:
@@ -104,11 +131,22 @@ def main() -> None:
                             "num_envs_per_rank": env.num_envs, "seed_of_rank_0": env_cfg.seed})
     where = env.device if ranks is None else f"each of {ranks.world_size} ranks ({backend_for(env_cfg.device)})"
     print(f"task {spec.name} | {env.num_envs} envs on {where} | policy {train_cfg.policy} | logs {log_dir}")
+    video = None
+    if clip_ext and main_rank:
+        video = TrainingVideo(env, os.path.join(log_dir, "videos"), args.video_interval, args.video_length,
+                              size=args.video_size)
+        gif = " (GIF: imageio-ffmpeg is not installed)" if clip_ext == ".gif" else ""
+        print(f"video: a clip of {args.video_length} steps of env 0 every {args.video_interval} steps into "
+              f"{os.path.join(log_dir, 'videos')}{gif}")
+        video.attach()
     try:
         runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
-    except TrainingInterrupted as e:  # Ctrl-C: the iteration in progress finished and was saved (see LocoRunner)
+    except TrainingInterrupted as e:  # Ctrl-C / SIGTERM: the iteration in progress finished and was saved
         print(f"interrupted: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
-        sys.exit(130)
+        sys.exit(e.exit_code)  # 130 (SIGINT) or 143 (SIGTERM)
+    finally:
+        if video is not None:
+            video.close()  # a clip in progress is finished, shorter
 
 
 if __name__ == "__main__":
