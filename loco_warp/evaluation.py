@@ -8,6 +8,14 @@ are ignored, and the rollout stops once every env has. So exactly ``E`` episodes
 (stopping at the first ``E`` finished episodes would favour short ones).
 
 Standard deviations are population ones (ddof=0): over episodes for one run, over the runs' means for several.
+
+The paper's protocol (:func:`protocol_summary`, ``evaluate.py --protocol paper``): a checkpoint is scored as ``R``
+runs of :data:`EPISODES_PER_RUN` = 3 episodes each, every metric a run's mean over its 3 episodes, reported as mean
++- std over the ``R`` runs; several checkpoints of one policy (its seeds) as mean +- std over the seeds, each seed's
+value the mean of its runs (:func:`protocol_over_seeds`). The ``3 R`` episodes are the first ``3 R`` of the
+per-episode arrays in their stored order (:meth:`EpisodeRecorder.result`: env-major, env 0's episodes in order, then
+env 1's, ...), run ``j`` = entries ``3 j, 3 j + 1, 3 j + 2``; the per-env quotas are fixed before the rollout, so
+which episodes count does not depend on how they end either.
 """
 
 from __future__ import annotations
@@ -24,7 +32,11 @@ import torch
 METRICS = {
     "return": "episode return (sum of rewards)",
     "distance": "progress along +x at the episode end [m]",
-    "collisions": "control steps with robot-obstacle contact per episode, over episodes that met an obstacle",
+    "collisions": "the env's collision count per episode [control steps], over episodes that met an obstacle (the "
+                  "paper's count: steps with any robot-obstacle contact or a non-foot link on the ground; envs "
+                  "before it, and eval.json files written by them, counted obstacle contact force > 1 N here)",
+    "collisions_force": "control steps with robot-obstacle contact force > 1 N per episode, over episodes that met "
+                        "an obstacle (optional: only where the env reports it)",
     "fall": "fall rate (episodes ended by a fall)",
     "speed": "mean forward speed, distance / (length * control_dt) [m/s]",
     "length": "episode length [control steps]",
@@ -39,6 +51,7 @@ TABLE_COLUMNS = {
     "return": "return",
     "distance": "distance [m]",
     "collisions": "collisions / ep (met)",
+    "collisions_force": "collisions F>1N / ep (met)",
     "fall": "fall rate",
     "speed": "speed [m/s]",
     "length": "length [steps]",
@@ -47,6 +60,12 @@ TABLE_COLUMNS = {
 """Metric -> column header of the printed / markdown tables (all metrics are in the JSON)."""
 
 RATES = ("fall", "met_obstacle", "stuck", "time_out", "nan")
+
+MET_ONLY = ("collisions", "collisions_force")
+"""Metrics averaged over the episodes that met an obstacle only."""
+
+OPTIONAL = ("collisions_force",)
+"""Metrics an env may not report: left out of summaries and tables where absent."""
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -180,8 +199,9 @@ def _stat(x: np.ndarray) -> dict:
 
 
 def summarize(per_episode: dict[str, np.ndarray], control_dt: float) -> dict[str, dict]:
-    """Per-run summary: ``metric -> {"mean", "std", "n"}`` over episodes (see :data:`METRICS`); ``collisions``
-    over the episodes that met an obstacle only (``n`` of them; mean ``None`` when there are none)."""
+    """Per-run summary: ``metric -> {"mean", "std", "n"}`` over episodes (see :data:`METRICS`; a metric absent from
+    ``per_episode`` is left out); the :data:`MET_ONLY` collision counts over the episodes that met an obstacle
+    only (``n`` of them; mean ``None`` when there are none)."""
     length = per_episode["length"]
     speed = per_episode["distance"] / (np.maximum(length, 1) * control_dt)
     met = per_episode["met_obstacle"] > 0.5
@@ -189,8 +209,9 @@ def summarize(per_episode: dict[str, np.ndarray], control_dt: float) -> dict[str
     for key in METRICS:
         if key == "speed":
             out[key] = _stat(speed)
-        elif key == "collisions":
-            out[key] = _stat(per_episode["collisions"][met])
+        elif key in MET_ONLY:
+            if key in per_episode:
+                out[key] = _stat(per_episode[key][met])
         elif key in per_episode:
             out[key] = _stat(per_episode[key] > 0.5 if key in RATES else per_episode[key])
     return out
@@ -203,6 +224,109 @@ def aggregate(summaries: Sequence[dict[str, dict]]) -> dict[str, dict]:
     return {k: _stat([s[k]["mean"] for s in summaries if k in s and s[k]["mean"] is not None]) for k in keys}
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# The paper's protocol: R runs of 3 episodes (module docstring)
+PROTOCOLS = ("episodes", "paper")
+"""``evaluate.py --protocol``: ``episodes`` = statistics over episodes (the default); ``paper`` = also the paper's
+runs of :data:`EPISODES_PER_RUN` episodes."""
+
+EPISODES_PER_RUN = 3
+DEFAULT_RUNS = 10
+
+PROTOCOL_METRICS = {
+    "distance": "a run's mean progress along +x over its 3 episodes [m]",
+    "collisions": "a run's mean collision count over those of its episodes that met an obstacle [control steps]; "
+                  "a run where none did has no value and is left out",
+    "collisions_force": "the same with the contact-force count (optional: only where the env reports it)",
+    "fall": "a run's fall rate (episodes of the 3 ended by a fall / 3)",
+}
+"""Per-run metrics of the paper's protocol, in table order (see :data:`METRICS` for the episode values)."""
+
+PROTOCOL_COLUMNS = {
+    "distance": "distance [m]",
+    "collisions": "collisions / ep (met)",
+    "collisions_force": "collisions F>1N / ep (met)",
+    "fall": "fall rate",
+}
+
+PROTOCOL_SELECTION = ("the first runs x 3 episodes of per_episode in its stored order (env-major: env 0's "
+                      "episodes in order, then env 1's, ...); run j = entries 3j, 3j+1, 3j+2")
+
+
+def protocol_run_values(per_episode: dict[str, np.ndarray], runs: int = DEFAULT_RUNS) -> dict[str, np.ndarray]:
+    """``metric -> [runs]`` float64: each run's value of every :data:`PROTOCOL_METRICS` metric present in
+    ``per_episode`` (per-episode arrays, at least ``3 runs`` entries each, as :func:`run_episodes` returns them or
+    eval.json stores them), from its first ``3 runs`` episodes grouped as :data:`PROTOCOL_SELECTION` says.
+    :data:`MET_ONLY` metrics average a run's episodes that met an obstacle (``met_obstacle`` > 0.5); NaN where none
+    of its 3 did. Raises ValueError when there are too few episodes."""
+    if runs < 1:
+        raise ValueError(f"runs must be >= 1, got {runs}")
+    need = runs * EPISODES_PER_RUN
+    have = len(per_episode["distance"])
+    if have < need:
+        raise ValueError(f"the paper's protocol with {runs} runs needs {need} episodes, got {have}")
+
+    def first(key):
+        return np.asarray(per_episode[key], dtype=np.float64)[:need].reshape(runs, EPISODES_PER_RUN)
+
+    met = first("met_obstacle") > 0.5
+    n_met = met.sum(1)
+    out = {}
+    for key in PROTOCOL_METRICS:
+        if key not in per_episode:
+            continue
+        x = first(key)
+        if key in RATES:
+            x = (x > 0.5).astype(np.float64)
+        if key in MET_ONLY:
+            total = np.where(met, x, 0.0).sum(1)
+            out[key] = np.where(n_met > 0, total / np.maximum(n_met, 1), np.nan)
+        else:
+            out[key] = x.mean(1)
+    return out
+
+
+def protocol_summary(per_episode: dict[str, np.ndarray], runs: int = DEFAULT_RUNS) -> dict:
+    """One checkpoint under the paper's protocol: ``{"runs": R, "episodes_per_run": 3, "values": {metric: [R]
+    per-run values, None where a run has none}, "stats": {metric: {"mean", "std", "n"}}}``, the stats over the
+    runs that have a value (``n`` of them; mean None when none has). See :func:`protocol_run_values`."""
+    values = protocol_run_values(per_episode, runs)
+    stats = {k: _stat(v[np.isfinite(v)]) for k, v in values.items()}
+    return {"runs": runs, "episodes_per_run": EPISODES_PER_RUN,
+            "values": {k: [float(x) if np.isfinite(x) else None for x in v] for k, v in values.items()},
+            "stats": stats}
+
+
+def protocol_over_seeds(summaries: Sequence[dict]) -> dict[str, dict]:
+    """Several checkpoints of one policy (its seeds) under the paper's protocol: ``metric -> {"mean", "std", "n"}``
+    over the seeds, each seed's value its mean over its runs (:func:`protocol_summary`'s ``stats`` mean); a seed
+    without a value is left out of that metric, ``n`` = seeds used."""
+    return aggregate([s["stats"] for s in summaries])
+
+
+def protocol_report(runs: Sequence[dict], num_runs: int = DEFAULT_RUNS) -> dict:
+    """The ``"protocol"`` section of an eval.json report from its ``runs`` entries (each with ``task``, ``policy``,
+    ``train_task``, ``run``, ``checkpoint`` and ``per_episode``, as scripts/evaluate.py writes them): every
+    checkpoint's :func:`protocol_summary` and, per (task, policy, training task), the :func:`protocol_over_seeds`
+    of its checkpoints."""
+    checkpoints, groups = [], {}
+    for r in runs:
+        per = {k: np.asarray(v) for k, v in r["per_episode"].items()}
+        entry = {k: r.get(k) for k in ("task", "policy", "train_task", "run", "checkpoint", "train_seed")}
+        checkpoints.append({**entry, **protocol_summary(per, num_runs)})
+        groups.setdefault((r["task"], r["policy"], r["train_task"]), []).append(checkpoints[-1])
+    present = {k for c in checkpoints for k in c["stats"]}
+    return {
+        "name": "paper", "runs": num_runs, "episodes_per_run": EPISODES_PER_RUN, "selection": PROTOCOL_SELECTION,
+        "std": "population (ddof=0): over a checkpoint's runs; over seeds of the seeds' means over their runs",
+        "metrics": {k: v for k, v in PROTOCOL_METRICS.items() if k in present},
+        "checkpoints": checkpoints,
+        "over_seeds": [{"task": t, "policy": pol, "train_task": tt, "num_seeds": len(cs),
+                        "checkpoints": [c["checkpoint"] for c in cs],
+                        "summary": protocol_over_seeds(cs)} for (t, pol, tt), cs in groups.items()],
+    }
+
+
 def _fmt(stat: dict | None, key: str, pm: bool) -> str:
     if not stat or stat["mean"] is None:
         return "-"
@@ -211,15 +335,19 @@ def _fmt(stat: dict | None, key: str, pm: bool) -> str:
     return text + (f" ± {stat['std']:.{digits}f}" if pm else "")
 
 
-def markdown_table(rows: Iterable[dict], label_cols: dict[str, str], rate_pm: bool) -> str:
-    """Markdown table: ``label_cols`` (row key -> header) then one column per :data:`TABLE_COLUMNS` metric of
-    ``row["summary"]``; rates get a ``±`` part only when ``rate_pm`` (std over runs, not over episodes)."""
-    head = [*label_cols.values(), *TABLE_COLUMNS.values()]
+def markdown_table(rows: Iterable[dict], label_cols: dict[str, str], rate_pm: bool,
+                   columns: dict[str, str] = TABLE_COLUMNS) -> str:
+    """Markdown table: ``label_cols`` (row key -> header) then one column per ``columns`` metric of
+    ``row["summary"]`` (an :data:`OPTIONAL` one only where some row has it); rates get a ``±`` part only when
+    ``rate_pm`` (std over runs, not over episodes)."""
+    rows = list(rows)
+    cols = [k for k in columns if k not in OPTIONAL or any(k in r["summary"] for r in rows)]
+    head = [*label_cols.values(), *(columns[k] for k in cols)]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" if i < len(label_cols) else "---:"
                                                              for i in range(len(head))) + "|"]
     for row in rows:
         cells = [str(row.get(c, "?")) for c in label_cols]
-        cells += [_fmt(row["summary"].get(k), k, rate_pm or k not in RATES) for k in TABLE_COLUMNS]
+        cells += [_fmt(row["summary"].get(k), k, rate_pm or k not in RATES) for k in cols]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -236,6 +364,18 @@ def evaluation_markdown(report: dict) -> str:
     if any(a["num_runs"] > 1 for a in report["aggregate"]):
         out += ["", "Over runs (mean ± std of the per-run means):", ""]
         out.append(markdown_table(report["aggregate"], {**labels, "num_runs": "runs"}, rate_pm=True))
+    proto = report.get("protocol")
+    if proto:
+        r = proto["runs"]
+        out += ["", f"The paper's protocol ({r} runs of {proto['episodes_per_run']} episodes per checkpoint: "
+                f"{proto['selection']}; ± = std over the runs, collisions over a run's episodes that met an "
+                "obstacle, runs where none did left out):", ""]
+        rows = [{**c, "summary": c["stats"]} for c in proto["checkpoints"]]
+        out.append(markdown_table(rows, {**labels, "run": "run"}, rate_pm=True, columns=PROTOCOL_COLUMNS))
+        if any(g["num_seeds"] > 1 for g in proto["over_seeds"]):
+            out += ["", "The paper's protocol over seeds (mean ± std of the seeds' means over their runs):", ""]
+            out.append(markdown_table(proto["over_seeds"], {**labels, "num_seeds": "seeds"}, rate_pm=True,
+                                      columns=PROTOCOL_COLUMNS))
     return "\n".join(out) + "\n"
 
 

@@ -1,7 +1,9 @@
 """Evaluate trained policies: the deterministic policy over N full episodes per task, with the paper's metrics.
 
     python scripts/evaluate.py --checkpoint RUN [RUN ...] [--task T ...] [--episodes 256] [--seed S] [--out DIR]
-                               [--stochastic]
+                               [--stochastic] [--protocol {episodes,paper}] [--runs 10]
+    python scripts/evaluate.py --table paper CHECKPOINT_OR_BANK [...] [--runs 10] [--out DIR]
+    python scripts/evaluate.py --table paper --from_json EVAL_JSON [...] [--runs 10] [--out DIR]
 
 Each RUN is a checkpoint file or a run folder (its newest checkpoint); without --checkpoint the newest run of
 the (first) --task under --log_root. --task defaults to the training task(s) saved in the runs' config.json; a
@@ -12,6 +14,17 @@ episodes that met an obstacle, as the paper does), fall rate, speed [m/s] and ep
 several runs of one policy (seeds), as mean +- std over runs. Writes eval.json (every episode's values too) and
 eval.md to --out (default: the first checkpoint's run folder), never overwriting: eval_1.json, ... instead.
 ``--stochastic`` samples the actions as in training (seeded by --seed) instead of taking the mean action.
+
+``--protocol paper`` adds the paper's scoring next to the per-episode statistics (eval.json's "protocol" section,
+a table in eval.md): per checkpoint --runs R runs (default 10) of 3 episodes, reported as mean +- std over the runs,
+and for several checkpoints of one policy mean +- std over the seeds of each seed's mean over its runs; the runs are
+the first 3 R episodes in the order eval.json stores them (loco_warp/evaluation.py). --episodes defaults to 3 R.
+
+``--table paper`` scores checkpoints trained on thin_obstacle that way on thin_obstacle, dynamic_obstacle and
+thin_obstacle_rugged (or --task) and writes the paper's Table 2 and Table 3 layout (rows: policies, the checkpoints
+of one policy its seeds; the paper's numbers beside ours) as table.md and table.json, next to eval.json and
+eval.md; ``--from_json`` builds the tables from eval.json files (or folders of them) without running an episode
+(loco_warp/tables.py).
 """
 
 from __future__ import annotations
@@ -28,10 +41,14 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from loco_warp.cli import UserError, make_parser, positive_int, run_main
 from loco_warp.env import resolve_device
 from loco_warp.evaluation import (
+    DEFAULT_RUNS,
+    EPISODES_PER_RUN,
     METRICS,
+    PROTOCOLS,
     StochasticPolicy,
     aggregate,
     evaluation_markdown,
+    protocol_report,
     run_episodes,
     summarize,
     unique_paths,
@@ -45,6 +62,7 @@ from loco_warp.runner import (
     make_env,
     make_runner,
 )
+from loco_warp.tables import TABLE_TASKS, TRAIN_TASK, load_reports, paper_tables, tables_markdown
 
 
 def _configs(args, task: str, checkpoint: str | None):
@@ -61,7 +79,21 @@ def main() -> None:
     task.nargs, task.default, task.help = "+", None, "tasks to evaluate on (default: the runs' training task)"
     p.add_argument("--checkpoint", nargs="+", default=None, metavar="RUN", help="checkpoint files or run folders")
     p.add_argument("--log_root", default="logs", help="where to look for the latest run without --checkpoint")
-    p.add_argument("--episodes", type=positive_int, default=256, help="episodes per run and task")
+    p.add_argument("paths", nargs="*", metavar="CHECKPOINT_OR_BANK",
+                   help="with --table: checkpoint files, run or bank folders (eval.json files with --from_json)")
+    p.add_argument("--episodes", type=positive_int, default=None,
+                   help="episodes per run and task (default 256; 3 x --runs with --protocol paper)")
+    p.add_argument("--protocol", choices=PROTOCOLS, default=None,
+                   help="episodes (default): statistics over episodes; paper: also the paper's runs of 3 episodes, "
+                        "mean ± std over runs and over seeds")
+    p.add_argument("--runs", type=positive_int, default=None,
+                   help=f"--protocol paper / --table: runs of {EPISODES_PER_RUN} episodes per checkpoint "
+                        f"(default {DEFAULT_RUNS})")
+    p.add_argument("--table", choices=("paper",), default=None,
+                   help="write the paper's Table 2 (thin_obstacle) and Table 3 (zero-shot on dynamic_obstacle and "
+                        "thin_obstacle_rugged) from checkpoints trained on thin_obstacle; implies --protocol paper")
+    p.add_argument("--from_json", action="store_true",
+                   help="with --table: build the tables from eval.json files (the paths) without running episodes")
     p.add_argument("--out", default=None, metavar="DIR", help="where eval.json / eval.md go")
     p.add_argument("--stochastic", action="store_true",
                    help="sample the actions as in training instead of the deterministic mean action")
@@ -69,6 +101,9 @@ def main() -> None:
                    help="with sampled actions, multiply the policy's action-noise std by S (0 < S; implies "
                         "--stochastic): how much of the gait rides on the noise")
     args = p.parse_args()
+    _check_modes(args)
+    if args.from_json:
+        return _table_from_json(args)
     if args.noise_scale is not None:
         if not (args.noise_scale > 0 and math.isfinite(args.noise_scale)):
             raise UserError(f"--noise_scale must be a finite number > 0, got {args.noise_scale}")
@@ -83,12 +118,18 @@ def main() -> None:
     # Resolve and load every checkpoint before building any env.
     first_task = args.task[0] if args.task else "thin_obstacle"
     sources = []
-    for c in args.checkpoint or [None]:
+    for c in [*args.paths, *(args.checkpoint or [])] or [None]:
         _, _, train_cfg, path, _, run_cfg = _configs(args, first_task, c)
         sources.append({"path": path, "run_cfg": run_cfg, "policy": train_cfg.policy,
-                        "train_task": (run_cfg or {}).get("task", "?")})
+                        "train_task": (run_cfg or {}).get("task", "?"),
+                        "train_seed": ((run_cfg or {}).get("env") or {}).get("seed")})
+        if args.table and sources[-1]["train_task"] != TRAIN_TASK:
+            raise UserError(f"--table {args.table} takes checkpoints trained on {TRAIN_TASK}; {path} was trained on "
+                            f"{sources[-1]['train_task']}")
     if args.task:
         tasks = args.task
+    elif args.table:
+        tasks = list(TABLE_TASKS)
     else:
         tasks = list(dict.fromkeys(s["train_task"] for s in sources))
         if "?" in tasks:
@@ -136,6 +177,7 @@ def main() -> None:
             run = os.path.basename(os.path.dirname(os.path.abspath(path)))
             runs.append({
                 "task": spec.name, "policy": train_cfg.policy, "train_task": src["train_task"],
+                "train_seed": src["train_seed"],
                 "run": f"{run}/{os.path.basename(path)}", "checkpoint": os.path.abspath(path),
                 "iteration": ckpt.get("iter"), "episodes": args.episodes, "reward_preset": env_cfg.reward_preset,
                 "train_reward_preset": train_preset, "num_envs": env.num_envs,
@@ -155,6 +197,7 @@ def main() -> None:
     report = {
         "meta": {
             "episodes": args.episodes, "seed": seed, "num_envs": args.num_envs, "device": args.device,
+            "protocol": args.protocol,
             "overrides": args.set, "command": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "policy_output": ("deterministic" if not args.stochastic else "stochastic" if not args.noise_scale
                               else f"stochastic, noise x{args.noise_scale:g}"),
@@ -167,12 +210,84 @@ def main() -> None:
                        "checkpoints": [r["checkpoint"] for r in rs],
                        "summary": aggregate([r["summary"] for r in rs])} for (t, pol, tt), rs in groups.items()],
     }
+    if args.protocol == "paper":
+        report["protocol"] = protocol_report(runs, args.runs)
     text = evaluation_markdown(report)
     print(text)
     out = args.out or os.path.dirname(os.path.abspath(sources[0]["path"]))
     os.makedirs(out, exist_ok=True)
     json_path, md_path = unique_paths(out, "eval", [".json", ".md"])
     write_json(json_path, report)
+    with open(md_path, "x") as f:
+        f.write(text)
+    print(f"wrote {json_path} and {md_path}")
+    if args.table:
+        _write_tables(args, runs, report["meta"]["policy_output"], [json_path], out)
+
+
+def _check_modes(args) -> None:
+    """The flag combinations of --protocol / --runs / --table / --from_json / paths; fills their defaults."""
+    if args.paths and not args.table:
+        raise UserError(f"positional paths ({args.paths[0]} ...) are read by --table only; pass checkpoints with "
+                        "--checkpoint")
+    if args.from_json and not args.table:
+        raise UserError("--from_json builds a --table; pass --table paper")
+    if args.table:
+        if args.protocol == "episodes":
+            raise UserError(f"--table {args.table} scores with --protocol paper, not --protocol episodes")
+        args.protocol = "paper"
+        if not args.paths and not args.checkpoint:
+            raise UserError(f"--table {args.table} needs checkpoints or bank folders (eval.json files with "
+                            "--from_json) as arguments")
+    args.protocol = args.protocol or "episodes"
+    if args.runs is not None and args.protocol != "paper":
+        raise UserError("--runs counts the runs of --protocol paper; pass --protocol paper")
+    args.runs = args.runs or DEFAULT_RUNS
+    if args.from_json:
+        given = {"--checkpoint": args.checkpoint, "--task": args.task, "--episodes": args.episodes,
+                 "--num_envs": args.num_envs, "--seed": args.seed, "--device": args.device,
+                 "--stochastic": args.stochastic or None, "--noise_scale": args.noise_scale, "--set": args.set or None}
+        extra = [flag for flag, v in given.items() if v is not None]
+        if extra:
+            raise UserError(f"--from_json runs no episodes; {', '.join(extra)} would be ignored")
+        return
+    need = args.runs * EPISODES_PER_RUN
+    if args.episodes is None:
+        args.episodes = need if args.protocol == "paper" else 256
+    elif args.protocol == "paper" and args.episodes < need:
+        raise UserError(f"--protocol paper with --runs {args.runs} needs --episodes >= {need}, got {args.episodes}")
+
+
+def _table_from_json(args) -> None:
+    try:
+        reports = load_reports(args.paths)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    outputs = {r["meta"].get("policy_output", "deterministic") for _, r in reports if isinstance(r.get("meta"), dict)}
+    if len(outputs) > 1:
+        raise UserError(f"the eval.json files mix policy outputs ({', '.join(sorted(outputs))}); pass one kind")
+    runs = [{**r, "source": path} for path, rep in reports for r in rep["runs"]]
+    out = args.out or os.path.dirname(os.path.abspath(reports[0][0]))
+    _write_tables(args, runs, outputs.pop() if outputs else "deterministic", [p for p, _ in reports], out)
+
+
+def _write_tables(args, runs: list[dict], policy_output: str, sources: list[str], out: str) -> None:
+    """table.json and table.md (never overwritten) from eval.json ``runs`` entries."""
+    try:
+        result = paper_tables(runs, args.runs)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    for label in result["left_out"]:
+        print(f"note: left out of the tables (not trained on {TRAIN_TASK}, or another task): {label}", file=sys.stderr)
+    meta = {"table": args.table, "paper": "LocoMamba paper (Wang and Tao, arXiv:2508.11849), Table 2/3",
+            "runs": args.runs, "episodes_per_run": EPISODES_PER_RUN, "policy_output": policy_output,
+            "sources": [os.path.abspath(s) for s in sources], "command": sys.argv,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    text = tables_markdown(result, meta)
+    print(text)
+    os.makedirs(out, exist_ok=True)
+    json_path, md_path = unique_paths(out, "table", [".json", ".md"])
+    write_json(json_path, {"meta": meta, **result})
     with open(md_path, "x") as f:
         f.write(text)
     print(f"wrote {json_path} and {md_path}")
