@@ -249,8 +249,9 @@ PROTOCOL_COLUMNS = {
     "fall": "fall rate",
 }
 
-PROTOCOL_SELECTION = ("the first runs x 3 episodes of per_episode in its stored order (env-major: env 0's "
-                      "episodes in order, then env 1's, ...); run j = entries 3j, 3j+1, 3j+2")
+PROTOCOL_SELECTION = ("R runs = the first 3 R episodes of per_episode in its stored order (env-major: env 0's "
+                      "episodes in order, then env 1's, ...), run j = entries 3j, 3j+1, 3j+2")
+"""How the paper's runs are drawn from a checkpoint's episodes (written into eval.json and the tables)."""
 
 
 def protocol_run_values(per_episode: dict[str, np.ndarray], runs: int = DEFAULT_RUNS) -> dict[str, np.ndarray]:
@@ -366,10 +367,8 @@ def evaluation_markdown(report: dict) -> str:
         out.append(markdown_table(report["aggregate"], {**labels, "num_runs": "runs"}, rate_pm=True))
     proto = report.get("protocol")
     if proto:
-        r = proto["runs"]
-        out += ["", f"The paper's protocol ({r} runs of {proto['episodes_per_run']} episodes per checkpoint: "
-                f"{proto['selection']}; ± = std over the runs, collisions over a run's episodes that met an "
-                "obstacle, runs where none did left out):", ""]
+        out += ["", f"The paper's protocol (R = {proto['runs']}: {proto['selection']}; ± = std over the runs, "
+                "collisions over a run's episodes that met an obstacle, runs where none did left out):", ""]
         rows = [{**c, "summary": c["stats"]} for c in proto["checkpoints"]]
         out.append(markdown_table(rows, {**labels, "run": "run"}, rate_pm=True, columns=PROTOCOL_COLUMNS))
         if any(g["num_seeds"] > 1 for g in proto["over_seeds"]):

@@ -200,10 +200,10 @@ def tables_markdown(result: dict, meta: dict) -> str:
     """Markdown of :func:`paper_tables`'s ``result``; ``meta`` gives ``runs`` and ``policy_output``."""
     out = [f"# The LocoMamba paper's Tables 2 and 3 with our checkpoints ({meta['runs']} runs of "
            f"{EPISODES_PER_RUN} episodes per checkpoint, {meta.get('policy_output', 'deterministic')} policy)", "",
-           f"Each checkpoint: the paper's protocol, {PROTOCOL_SELECTION}. A policy's checkpoints are its seeds: "
-           "mean ± std over the seeds of each seed's mean over its runs; with one seed, mean ± std over its runs. "
-           "Collisions [control steps] over a run's episodes that met an obstacle. \"paper\": LocoMamba paper, "
-           "Table 2/3; \"—\": no value (for the paper: not known here)."]
+           f"Each checkpoint: the paper's protocol, R = {meta['runs']}: {PROTOCOL_SELECTION}. A policy's "
+           "checkpoints are its seeds: mean ± std over the seeds of each seed's mean over its runs; with one seed, "
+           "mean ± std over its runs. Collisions [control steps] over a run's episodes that met an obstacle. "
+           "\"paper\": LocoMamba paper, Table 2/3; \"—\": no value (for the paper: not known here)."]
     for table in result["tables"]:
         out += ["", f"## {table['name']}: {table['title']}", ""]
         if not table["rows"]:
