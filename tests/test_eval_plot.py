@@ -28,6 +28,7 @@ from loco_warp.evaluation import (
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = ["--set", "env.episode_length=40"]
+TABLE2_HEADER = "| policy | paper's row | seeds | distance [m] | paper | collisions | paper |"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -384,6 +385,49 @@ def test_evaluate_zero_shot_on_rugged_and_refused_when_spaces_differ(seeds, tmp_
             "--num_envs", "1", "--device", "cpu", "--out", str(tmp_path), "--set", "env.camera.stack=2")
     _one_line_error(r, "trained with observations", "rugged")
     assert sorted(os.listdir(tmp_path)) == ["eval.json", "eval_1.json", "eval_1.md"]
+
+
+def test_table_paper_from_two_tiny_banks_and_again_from_their_eval_json(seeds, tmp_path):
+    """evaluate.py --table paper on a bank folder and a run folder (two seeds of proprio_mlp), 1 run of 3 of 4
+    episodes each: eval.json's protocol section beside the per-episode statistics, and Table 2's row."""
+    _, runs = seeds
+    bank = tmp_path / "pretrained" / "thin_obstacle" / "proprio_mlp"
+    r = run("bank.py", runs[0], "--into", str(bank), "--where", "CPU")
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = tmp_path / "out"
+    r = run("evaluate.py", "--table", "paper", str(bank), runs[1], "--task", "thin_obstacle", "--runs", "1",
+            "--episodes", "4", "--num_envs", "4", "--device", "cpu", "--out", str(out), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads((out / "eval.json").read_text())
+    assert report["meta"]["protocol"] == "paper" and len(report["runs"]) == 2
+    for rr in report["runs"]:
+        _check_run(rr, 4, 4)  # today's per-episode statistics are all still there
+    assert [rr["train_seed"] for rr in report["runs"]] == [1, 2]
+    proto = report["protocol"]
+    assert proto["runs"] == 1 and proto["episodes_per_run"] == 3
+    for c, rr in zip(proto["checkpoints"], report["runs"], strict=True):
+        per = rr["per_episode"]
+        assert c["checkpoint"] == rr["checkpoint"]
+        assert c["values"]["distance"] == [pytest.approx(np.mean(per["distance"][:3]))]  # the first 3 episodes
+        assert c["values"]["fall"] == [pytest.approx(np.mean(per["fall"][:3]))]
+    (group,) = proto["over_seeds"]
+    seed_means = [c["stats"]["distance"]["mean"] for c in proto["checkpoints"]]
+    assert group["num_seeds"] == 2
+    assert group["summary"]["distance"]["mean"] == pytest.approx(np.mean(seed_means))
+    assert group["summary"]["distance"]["std"] == pytest.approx(np.std(seed_means))
+    md = (out / "eval.md").read_text()
+    assert "Per run (± = std over episodes" in md and "The paper's protocol (R = 1:" in md
+    d = group["summary"]["distance"]
+    table = (out / "table.md").read_text().splitlines()
+    assert TABLE2_HEADER in table  # the committed format
+    assert any(ln.startswith(f"| proprio_mlp | Proprio-only | 2 | {d['mean']:.2f} ± {d['std']:.2f} | 6.1 | ")
+               for ln in table), table
+    assert "(no checkpoint trained on thin_obstacle was evaluated on dynamic_obstacle, thin_obstacle_rugged)" in table
+    # the same tables from the eval.json, no episode run
+    r = run("evaluate.py", "--table", "paper", "--from_json", str(out / "eval.json"), "--runs", "1", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    first, second = (json.loads((out / f).read_text()) for f in ("table.json", "table_1.json"))
+    assert first["tables"] == second["tables"]
 
 
 def test_plot_writes_curves_for_one_and_for_two_runs(seeds, tmp_path):
