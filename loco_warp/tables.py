@@ -122,7 +122,8 @@ def paper_tables(runs: Sequence[dict], num_runs: int = DEFAULT_RUNS) -> dict:
 
     Returns ``{"tables": [{"name", "title", "tasks", "rows": [{"policy", "paper_row", "checkpoints", "train_seeds",
     "cells": {task: {metric: {"mean", "std", "n", "seeds", "std_over"}}}, "paper": {task: {metric: [mean, std] |
-    None}}}]}], "left_out": [run labels not in any table]}``; ``n`` counts runs (``std_over == "runs"``) or seeds.
+    None}}}]}], "left_out": [run labels not in any table], "notes": [lines on checkpoints of one policy trained
+    with one seed]}``; ``n`` counts runs (``std_over == "runs"``) or seeds.
     Raises ValueError when a checkpoint is given twice for one task, a run has too few episodes for ``num_runs``
     runs, or no run fits any table."""
     by_policy: dict[str, dict[str, list[dict]]] = {}
@@ -148,6 +149,13 @@ def paper_tables(runs: Sequence[dict], num_runs: int = DEFAULT_RUNS) -> dict:
     if not by_policy:
         raise ValueError(f"no evaluation of a checkpoint trained on {TRAIN_TASK} on {', '.join(TABLE_TASKS)} "
                          "among the inputs")
+    notes = []
+    for policy, per_task in by_policy.items():
+        seeds = {}
+        for s in (s for ss in per_task.values() for s in ss if s["train_seed"] is not None):
+            seeds.setdefault(s["train_seed"], set()).add(s["checkpoint"])
+        notes += [f"{policy}: {len(c)} checkpoints were trained with seed {seed}, yet count as seeds: "
+                  f"{', '.join(sorted(map(str, c)))}" for seed, c in seeds.items() if len(c) > 1]
     tables = []
     for spec in TABLES:
         rows = []
@@ -168,7 +176,7 @@ def paper_tables(runs: Sequence[dict], num_runs: int = DEFAULT_RUNS) -> dict:
                               for m in TABLE_METRICS} for t in spec["tasks"]},
             })
         tables.append({**spec, "tasks": list(spec["tasks"]), "rows": rows})
-    return {"tables": tables, "left_out": left_out}
+    return {"tables": tables, "left_out": left_out, "notes": notes}
 
 
 def _ours(cell: dict | None, row_seeds: int) -> str:

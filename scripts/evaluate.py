@@ -279,6 +279,8 @@ def _write_tables(args, runs: list[dict], policy_output: str, sources: list[str]
         raise UserError(str(e)) from None
     for label in result["left_out"]:
         print(f"note: left out of the tables (not trained on {TRAIN_TASK}, or another task): {label}", file=sys.stderr)
+    for note in result["notes"]:
+        print(f"note: {note}", file=sys.stderr)
     meta = {"table": args.table, "paper": "LocoMamba paper (Wang and Tao, arXiv:2508.11849), Table 2/3",
             "runs": args.runs, "episodes_per_run": EPISODES_PER_RUN, "policy_output": policy_output,
             "sources": [os.path.abspath(s) for s in sources], "command": sys.argv,

@@ -122,6 +122,7 @@ def test_table_from_json_rows_columns_and_the_papers_numbers(tmp_path, capsys):
                                               "--out", str(out), capsys=capsys)
     assert code == 0, err
     assert "left out of the tables" in err and "thin_obstacle_corridor | mamba" in err and "concat" in err
+    assert "trained with seed" not in err  # m1 and m2: seeds 3 and 4
     md = (out / "table.md").read_text()
     lines = md.splitlines()
     assert TABLE2_HEADER in lines and TABLE3_HEADER in lines
@@ -160,6 +161,9 @@ def test_the_papers_numbers_are_only_the_known_ones():
     assert known == {("mamba", "thin_obstacle", "distance"): (32.4, 5.2),
                      ("transformer", "thin_obstacle", "distance"): (24.9, None),
                      ("proprio_mlp", "thin_obstacle", "distance"): (6.1, None)}
+    same = paper_tables([_run("thin_obstacle", "mamba", "a", _flat(1.0), seed=3),
+                         _run("thin_obstacle", "mamba", "b", _flat(2.0), seed=3)], num_runs=2)
+    assert same["notes"] == ["mamba: 2 checkpoints were trained with seed 3, yet count as seeds: /banks/a, /banks/b"]
     with pytest.raises(ValueError, match="no evaluation of a checkpoint trained on thin_obstacle"):
         paper_tables([_run("rugged", "mamba", "m1", _flat(1.0))])
 
