@@ -206,7 +206,8 @@ def table_header(tasks: Sequence[str]) -> str:
 
 def tables_markdown(result: dict, meta: dict) -> str:
     """Markdown of :func:`paper_tables`'s ``result``; ``meta`` gives ``runs`` and ``policy_output``."""
-    out = [f"# The LocoMamba paper's Tables 2 and 3 with our checkpoints ({meta['runs']} runs of "
+    runs = f"{meta['runs']} run{'s' if meta['runs'] != 1 else ''}"
+    out = [f"# The LocoMamba paper's Tables 2 and 3 with our checkpoints ({runs} of "
            f"{EPISODES_PER_RUN} episodes per checkpoint, {meta.get('policy_output', 'deterministic')} policy)", "",
            f"Each checkpoint: the paper's protocol, R = {meta['runs']}: {PROTOCOL_SELECTION}. A policy's "
            "checkpoints are its seeds: mean ± std over the seeds of each seed's mean over its runs; with one seed, "
