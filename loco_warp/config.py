@@ -120,10 +120,10 @@ class ObstacleCfg:
     """MuJoCo solref time constant of robot-obstacle contacts [s]; must be >= 2 * sim.dt (MuJoCo's floor).
     0.01 = 2 * dt, the stiffest MuJoCo allows: thin obstacles stay solid where MuJoCo's default 0.02 lets the
     robot pass through (docs/design.md#obstacle-contacts; tests/test_physics.py asserts it)."""
-    friction: float = 0.5
+    friction: float = 1.0
     """Friction coefficient of robot-obstacle contacts (the obstacle's geom priority makes it win over the robot's
-    randomized friction): 0.5, the low end of ``domain_rand.friction``, so a leg slides along a wall rather than
-    climbing it."""
+    randomized friction): 1.0, the robot's nominal friction; at 0.5 a robot pressed into a thin wall slides and
+    bounces off instead of staying against it (docs/design.md#newton-19)."""
     contact_dampratio: float = 1.0
     """MuJoCo solref damping ratio of robot-obstacle contacts."""
     contact_solimp: tuple[float, float, float, float, float] = (0.9, 0.99, 0.001, 0.5, 2.0)

@@ -387,10 +387,24 @@ def test_evaluate_zero_shot_on_rugged_and_refused_when_spaces_differ(seeds, tmp_
     assert sorted(os.listdir(tmp_path)) == ["eval.json", "eval_1.json", "eval_1.md"]
 
 
-def test_table_paper_from_two_tiny_banks_and_again_from_their_eval_json(seeds, tmp_path):
+@pytest.fixture(scope="module")
+def paper_seeds(tmp_path_factory):
+    """Two tiny proprio_mlp runs (seeds 1, 2) trained on thin_obstacle, the task the paper's tables are about."""
+    root = tmp_path_factory.mktemp("paper_logs")
+    for seed in (1, 2):
+        r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu",
+                "--policy", "proprio_mlp", "--seed", str(seed), "--run_name", f"s{seed}", "--log_root", str(root),
+                *FAST)
+        assert r.returncode == 0, r.stderr[-3000:]
+    runs = sorted(glob.glob(str(root / "thin_obstacle" / "*")))
+    assert len(runs) == 2
+    return root, runs
+
+
+def test_table_paper_from_two_tiny_banks_and_again_from_their_eval_json(paper_seeds, tmp_path):
     """evaluate.py --table paper on a bank folder and a run folder (two seeds of proprio_mlp), 1 run of 3 of 4
     episodes each: eval.json's protocol section beside the per-episode statistics, and Table 2's row."""
-    _, runs = seeds
+    _, runs = paper_seeds
     bank = tmp_path / "pretrained" / "thin_obstacle" / "proprio_mlp"
     r = run("bank.py", runs[0], "--into", str(bank), "--where", "CPU")
     assert r.returncode == 0, r.stderr[-3000:]

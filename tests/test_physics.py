@@ -163,9 +163,9 @@ def push_env():
 
 def test_thin_wall_stays_solid_under_held_push(push_env):
     """Base velocity held at 2 and 4 m/s against a 3 cm wall, re-set before every physics step for 1.5 s: no
-    robot shape gets 0.7 cm into the wall at 2 m/s nor 1.5 cm at 4 m/s, nothing goes through (0.24 and 1.04 cm
-    measured on Newton 1.9, 0.43 and 0.13 cm on Newton 1.8; 0.99 and 2.99 cm with contact_margin 0 and MuJoCo's
-    default solimp, docs/design.md#solid-obstacles). Obstacle geoms carry the margin, the others none."""
+    robot shape gets 0.7 cm into the wall (0.43 and 0.56 cm measured on Newton 1.9, 0.43 and 0.13 cm on Newton 1.8;
+    0.99 and 2.99 cm with contact_margin 0 and MuJoCo's default solimp, docs/design.md#solid-obstacles). Obstacle
+    geoms carry the margin, the others none."""
     env = push_env
     oc = env.cfg.obstacles
     margin = env.sim.solver.mjw_model.geom_margin.numpy()[0]  # [ngeom] of one world (ground, obstacles, robot)
@@ -175,8 +175,7 @@ def test_thin_wall_stays_solid_under_held_push(push_env):
     depth, force = _push_into_wall(env, torch.tensor([2.0, 4.0]), steps=steps, stand_steps=40)
     assert bool((force.amax(0) > 100.0).all()) and bool((depth.amax(0) > -oc.contact_margin - 0.005).all())
     assert bool((force[steps // 2 :] > 100.0).float().mean(0).gt(0.9).all()), "pushed against it throughout"
-    deepest = depth.amax(0)
-    assert deepest[0] < 0.007 and deepest[1] < 0.015, f"penetration under a held push at 2, 4 m/s: {deepest.tolist()} m"
+    assert depth.max() < 0.007, f"penetration under a held push at 2, 4 m/s: {depth.amax(0).tolist()} m"
 
 
 @pytest.fixture(scope="module")
@@ -249,10 +248,15 @@ def test_torque_per_substep_matches_pd_law_and_integral(gain_env, monkeypatch):
         torch.testing.assert_close(env.torque_sq_integral, total, rtol=1e-5, atol=1e-4)
 
 
-def test_obstacle_contact_parameters_win(push_env):
+def test_obstacle_contact_parameters_win():
     """Robot-obstacle contacts take the obstacle's solref, solimp and friction (geom priority), not an average of
-    both geoms' nor the larger friction: held against the wall, every such contact reads the obstacle's values."""
-    env = push_env
+    both geoms' nor the larger friction (the robot's is 1.0 here, the obstacle's 0.3): held against the wall, every
+    such contact reads the obstacle's values."""
+    env = make_env(
+        "thin_walls", 2, domain_rand__enabled=False, camera__enabled=False, spawn_yaw_range=0.0,
+        init_joint_noise=0.0, obstacles__num_obstacles=2, obstacles__density=(1.0, 1.0), sim__substeps=1,
+        obstacles__friction=0.3,
+    )
     oc = env.cfg.obstacles
     _push_into_wall(env, torch.tensor([1.0, 1.0]), steps=40, stand_steps=40)
     m, d = env.sim.solver.mjw_model, env.sim.solver.mjw_data
@@ -268,4 +272,4 @@ def test_obstacle_contact_parameters_win(push_env):
     friction = d.contact.friction.numpy()[:ncon][pair]
     assert np.allclose(solref, [oc.contact_timeconst, oc.contact_dampratio], atol=1e-6)
     assert np.allclose(solimp, oc.contact_solimp, atol=1e-6)
-    assert np.allclose(friction[:, 0], oc.friction, atol=1e-6), "the obstacle's friction, not the robot's 1.0"
+    assert np.allclose(friction[:, 0], oc.friction, atol=1e-6), "the obstacle's friction, not the robot's"

@@ -56,6 +56,9 @@ CONTROL_SUBSTEPS = 8
 """Physics steps of 5 ms per control step: 40 ms, the reference's control period (25 Hz)."""
 SPAWN_XY_RANGE = 1.0
 """The robot spawns within +-1 m of the course origin in x and in y (the reference's U(-1, 1))."""
+OBSTACLE_FRICTION = 0.5
+"""Friction of robot-box and robot-fence contacts: the reference's PyBullet multiplies the two bodies' frictions,
+its boxes' 0.5 by the robot's randomized 0.5-1.25, i.e. 0.25-0.63."""
 FALL_HEIGHT = 0.2
 """The reference's fall: base height below this [m] ..."""
 FALL_TILT = math.acos(0.6)
@@ -182,6 +185,7 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
             height=(BOX_HEIGHT, BOX_HEIGHT),
             density=(1.0, 1.0),
             density_ramp_iterations=0,
+            friction=OBSTACLE_FRICTION,
         ),
         # in the place of the library's uniform obstacle layout, before domain randomization
         events={"obstacles": EventTerm(func=corridor_layout,
