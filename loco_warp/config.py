@@ -191,13 +191,19 @@ class TerminationTerm:
 
 @dataclass(kw_only=True)
 class EventTerm:
-    """One named reset event: ``func(env, env_mask, **params)`` for the envs in ``env_mask`` ``[N]`` (bool), run at
-    every reset after the robot was placed at its spawn pose."""
+    """One named event: ``func(env, env_mask, **params)`` for the envs in ``env_mask`` ``[N]`` (bool). A "reset"
+    event runs at every reset, for the envs being reset, after the robot was placed at its spawn pose; an
+    "interval" event runs every ``interval_steps`` control steps for all envs, after the physics step (mjlab's
+    ``EventTermCfg(mode="interval")``, counted in steps)."""
 
     func: Callable[..., Any]
     """``func(env, env_mask, **params) -> None``; must leave the envs outside ``env_mask`` untouched."""
     params: dict[str, Any] = field(default_factory=dict)
     """Extra keyword arguments of ``func``."""
+    mode: str = "reset"
+    """When it runs: "reset" or "interval"."""
+    interval_steps: int = 1
+    """Control steps between two runs of an "interval" event (1: every step)."""
 
 
 @dataclass(kw_only=True)
@@ -296,8 +302,9 @@ class EnvCfg:
     terminations: TerminationCfg = field(default_factory=TerminationCfg)
     """Fall / collision / time-out rules and the task's termination terms."""
     events: dict[str, EventTerm | None] = field(default_factory=dict)
-    """The task's reset events, run after the defaults (``loco_warp.mdp.default_events``: ``obstacles``, then
-    ``domain_rand``); a term of the same name replaces the default's in its place, None removes it."""
+    """The task's events, run after the defaults (``loco_warp.mdp.default_events``: the reset events ``obstacles``,
+    then ``domain_rand``, and the interval event ``moving_obstacles``); a term of the same name replaces the
+    default's in its place, None removes it."""
     steps_per_iteration: int = 24
     """Control steps per learning iteration (set by the runner; drives the curricula)."""
     proprio: str = "base"

@@ -21,9 +21,10 @@ Sensor latency (domain randomization) delays the sensed part of ``proprio`` and 
 whole number of control steps; the action part is never delayed.
 
 Episode ends are named termination terms (``EnvCfg.terminations``, :func:`loco_warp.mdp.termination_terms`),
-resets run named events (``EnvCfg.events``, :func:`loco_warp.mdp.event_terms`), rewards are named reward terms.
-A control step: actions -> physics -> state check (NaN / solver overflow) -> contact bookkeeping (collision count,
-stuck tracker) -> termination terms -> reward terms -> reset of the done envs -> observations.
+resets and intervals run named events (``EnvCfg.events``, :func:`loco_warp.mdp.event_terms`), rewards are named
+reward terms. A control step: actions -> physics -> interval events -> state check (NaN / solver overflow) ->
+contact bookkeeping (collision counts, stuck tracker) -> termination terms -> reward terms -> reset of the done
+envs -> observations.
 
 Everything in :meth:`step` is batched over envs; the only host synchronisation is one ``any(dones)``.
 """
@@ -89,7 +90,9 @@ class LocoEnv(VecEnv):
         self.termination_terms = mdp.termination_terms(cfg.terminations)
         """Resolved termination terms: the defaults with the task's ``terminations.terms`` applied."""
         self.event_terms = mdp.event_terms(cfg.events)
-        """Resolved reset events, in the order they run: the defaults with the task's ``events`` applied."""
+        """Resolved events, in the order they run: the defaults with the task's ``events`` applied."""
+        self._reset_events = [t for t in self.event_terms.values() if t.mode == "reset"]
+        self._interval_events = [t for t in self.event_terms.values() if t.mode == "interval"]
         self._failure_terms = [(k, t) for k, t in self.termination_terms.items() if not t.time_out]
         self._time_out_terms = [(k, t) for k, t in self.termination_terms.items() if t.time_out]
         self.device = resolve_device(cfg.device)
@@ -160,8 +163,11 @@ class LocoEnv(VecEnv):
         # Constants used every step, made once (a per-step torch.tensor() would copy host -> device each time).
         self._world_up = torch.tensor([[0.0, 0.0, 1.0]], device=dev).expand(n, 3)
         oc = cfg.obstacles
-        self._course_lo = torch.tensor([oc.x_range[0], oc.y_range[0]], device=dev)
-        self._course_hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=dev)
+        self.course_lo = torch.tensor([oc.x_range[0], oc.y_range[0]], device=dev)
+        """Lower corner (x, y) of the obstacle course from the env origin ``[2]`` [m]."""
+        self.course_hi = torch.tensor([oc.x_range[1], oc.y_range[1]], device=dev)
+        """Upper corner (x, y) of the obstacle course from the env origin ``[2]`` [m]."""
+        self._all_envs = torch.ones(n, dtype=torch.bool, device=dev)
         self.extras: dict = {"log": {}}
         self.faults = FaultInjector(cfg.faults, n, dev, self.gen)  # off unless env.faults.* is set
         self.restart_all_episodes()
@@ -185,8 +191,9 @@ class LocoEnv(VecEnv):
         self.sim.step()
         self.episode_length_buf += 1
         self.common_step_counter += 1
-        if self.cfg.obstacles.speed[1] > 0.0 and self.sim.num_obstacles > 0:
-            self._move_obstacles()
+        for event in self._interval_events:  # e.g. moving obstacles
+            if self.common_step_counter % event.interval_steps == 0:
+                event.func(self, self._all_envs, **event.params)
         self.faults.inject_state(self.sim)  # after the physics step, as a real fault would appear
 
         bad = self._check_state()
@@ -442,7 +449,7 @@ class LocoEnv(VecEnv):
         newton.eval_fk(self.sim.model, self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.state_0,
                        mask=self._fk_mask)
 
-        for event in self.event_terms.values():
+        for event in self._reset_events:
             event.func(self, mask, **event.params)
         if self.shapes_changed:
             self.sim.notify_shapes()
@@ -465,22 +472,6 @@ class LocoEnv(VecEnv):
         """Uniform samples in ``[lo, hi)`` of the given shape from the env's generator."""
         lo, hi = lo_hi
         return lo + (hi - lo) * torch.rand(*shape, device=self.device, generator=self.gen)
-
-    def _move_obstacles(self) -> None:
-        """Advance moving obstacles by one control step; they bounce off the borders of the course."""
-        xform, half = self.sim.obstacle_state()
-        rel = xform[..., :2] - self.origin[:, None, :2] + self.obstacle_vel * self.control_dt
-        lo, hi = self._course_lo, self._course_hi
-        out = (rel < lo) | (rel > hi)
-        self.obstacle_vel = torch.where(out, -self.obstacle_vel, self.obstacle_vel)
-        rel = torch.minimum(torch.maximum(rel, lo), hi)
-        xy = rel + self.origin[:, None, :2]
-        ground = self.terrain.height_at(xy.reshape(-1, 2)).view_as(xy[..., 0])
-        z = torch.where(self.obstacle_active, ground + half[..., 2], xform[..., 2])
-        new = torch.cat([xy, z[..., None], xform[..., 3:]], dim=-1)
-        new = torch.where(self.obstacle_active[..., None], new, xform)
-        self.sim.set_obstacles(torch.ones(self.num_envs, dtype=torch.bool, device=self.device), new, half)
-        self.sim.notify_shapes()
 
     # ------------------------------------------------------------------------------------------
     def _compute_observations(self) -> TensorDict:

@@ -3,8 +3,8 @@
 * reward terms ``term(env, **params) -> [N]`` float, weighted and summed (:func:`reward_terms`);
 * termination terms ``term(env, **params) -> [N]`` bool, each a failure or a time-out (:func:`termination_terms`;
   defaults :func:`default_terminations`);
-* reset events ``event(env, env_mask, **params)``, run in order for the envs being reset (:func:`event_terms`;
-  defaults :func:`default_events`).
+* events ``event(env, env_mask, **params)``: reset events run in order for the envs being reset, interval
+  events every few control steps for all envs (:func:`event_terms`; defaults :func:`default_events`).
 
 A task adds, replaces (same name) or removes (None, for terminations and events) terms in its config:
 ``EnvCfg.rewards``, ``EnvCfg.terminations.terms``, ``EnvCfg.events``. Terms are batched over envs (torch) and
@@ -318,21 +318,55 @@ def randomize_physics(env, env_mask: torch.Tensor) -> None:
     env.shapes_changed = False  # set_physics_params notified the solver of shape changes too
 
 
+def move_obstacles(env, env_mask: torch.Tensor) -> None:
+    """Interval event: advance moving obstacles (``EnvCfg.obstacles.speed`` > 0, velocities drawn by
+    :func:`reset_obstacles` in ``env.obstacle_vel [N, K, 2]`` [m/s]) by one control step; they bounce off the
+    borders of the course (``x_range`` x ``y_range`` from the env origin) and follow the ground. Nothing when
+    the obstacles are static. The envs outside ``env_mask`` keep their obstacles where they are."""
+    oc = env.cfg.obstacles
+    if oc.speed[1] <= 0.0 or env.sim.num_obstacles == 0:
+        return
+    xform, half = env.sim.obstacle_state()
+    rel = xform[..., :2] - env.origin[:, None, :2] + env.obstacle_vel * env.control_dt
+    lo, hi = env.course_lo, env.course_hi
+    out = (rel < lo) | (rel > hi)
+    env.obstacle_vel = torch.where(out, -env.obstacle_vel, env.obstacle_vel)
+    rel = torch.minimum(torch.maximum(rel, lo), hi)
+    xy = rel + env.origin[:, None, :2]
+    ground = env.terrain.height_at(xy.reshape(-1, 2)).view_as(xy[..., 0])
+    z = torch.where(env.obstacle_active, ground + half[..., 2], xform[..., 2])
+    new = torch.cat([xy, z[..., None], xform[..., 3:]], dim=-1)
+    new = torch.where(env.obstacle_active[..., None], new, xform)
+    env.sim.set_obstacles(env_mask, new, half)
+    env.sim.notify_shapes()
+
+
 def default_events() -> dict:
-    """The default reset events, in order: ``obstacles`` (:func:`reset_obstacles`), ``domain_rand``
-    (:func:`randomize_physics`). Their settings are ``EnvCfg.obstacles`` and ``EnvCfg.domain_rand``."""
+    """The default events, in order: the reset events ``obstacles`` (:func:`reset_obstacles`) and
+    ``domain_rand`` (:func:`randomize_physics`), the interval event ``moving_obstacles`` (:func:`move_obstacles`,
+    every control step). Their settings are ``EnvCfg.obstacles`` and ``EnvCfg.domain_rand``."""
     from .config import EventTerm
 
-    return {"obstacles": EventTerm(func=reset_obstacles), "domain_rand": EventTerm(func=randomize_physics)}
+    return {"obstacles": EventTerm(func=reset_obstacles), "domain_rand": EventTerm(func=randomize_physics),
+            "moving_obstacles": EventTerm(func=move_obstacles, mode="interval")}
+
+
+EVENT_MODES = ("reset", "interval")
+"""When an event runs (``EventTerm.mode``)."""
 
 
 def event_terms(extra: dict) -> dict:
     """The default events with the task's ``extra`` applied by name: a new name runs after the defaults, a known
-    one is replaced in its place, None removes it."""
+    one is replaced in its place, None removes it. ValueError for an unknown mode or an interval below 1."""
     terms = default_events()
     for name, term in extra.items():
         if term is None:
             terms.pop(name, None)
         else:
             terms[name] = term
+    for name, term in terms.items():
+        if term.mode not in EVENT_MODES:
+            raise ValueError(f"event '{name}': mode must be one of {', '.join(EVENT_MODES)}, got '{term.mode}'")
+        if not isinstance(term.interval_steps, int) or term.interval_steps < 1:
+            raise ValueError(f"event '{name}': interval_steps must be an integer >= 1, got {term.interval_steps!r}")
     return terms

@@ -50,7 +50,7 @@ def test_train_py_distributed_on_cpu_writes_one_run_and_resumes_on_one_process(t
                  "--max_iterations", "1", "--log_dir", str(run), "--log_root", str(tmp_path / "logs"),
                  "--set", "env.episode_length=12")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert r.stdout.count("task thin_walls |") == 1  # only rank 0 prints
+    assert r.stdout.count("task thin_obstacle |") == 1  # only rank 0 prints (the default task)
     assert "each of 2 ranks (gloo)" in r.stdout
     assert sorted(os.listdir(tmp_path)) == ["run"]
     cfg = json.loads((run / "config.json").read_text())

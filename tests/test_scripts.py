@@ -99,11 +99,13 @@ def test_log_dir_with_checkpoints_is_not_overwritten(trained):
 
 def test_zero_shot_play_on_other_tasks(trained):
     ckpt_dir = glob.glob(str(trained / "thin_walls" / "*"))[0]
-    for task in ("rugged", "dynamic_obstacle"):
-        r = run("play.py", "--task", task, "--checkpoint", ckpt_dir, "--num_envs", "2", "--episodes", "2",
-                "--device", "cpu", *FAST)
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert f"on task {task}" in r.stdout and "return:" in r.stdout
+    r = run("play.py", "--task", "rugged", "--checkpoint", ckpt_dir, "--num_envs", "2", "--episodes", "2",
+            "--device", "cpu", *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "on task rugged" in r.stdout and "return:" in r.stdout
+    # the paper's tasks give the paper's proprioception: same shape, other meaning, refused
+    r = run("play.py", "--task", "dynamic_obstacle", "--checkpoint", ckpt_dir, "--num_envs", "2", "--device", "cpu")
+    _one_line_error(r, "'base' proprioceptive set", "dynamic_obstacle")
 
 
 def test_zero_shot_with_other_observation_spaces_is_refused(trained):

@@ -13,7 +13,7 @@ from loco_warp.registry import get_task, list_tasks, register_task
 from loco_warp.terrain import Terrain, rugged_blocks
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl
 
-PAPER_TASKS = {"thin_walls", "rugged", "dynamic_obstacle", "thin_obstacle_rugged"}
+PAPER_TASKS = {"thin_obstacle", "dynamic_obstacle", "thin_obstacle_rugged", "thin_walls", "rugged"}
 
 
 def test_paper_tasks_are_registered():
@@ -78,19 +78,49 @@ def test_rugged_spawns_on_tiles_and_curriculum_moves_rows():
     assert (env.tile_row[4:] == (rows[4:] - 1).clamp(min=0)).all()
 
 
-def test_dynamic_obstacles_move_and_static_ones_do_not():
-    dyn = make_env("dynamic_obstacle", 2, domain_rand__enabled=False, obstacles__density=(1.0, 1.0))
-    static = make_env("thin_walls", 2, domain_rand__enabled=False, obstacles__density=(1.0, 1.0))
+def test_dynamic_obstacles_move_like_the_references_and_the_fences_stay():
+    """dynamic_obstacle: boxes move 0.015-0.019 m per 40 ms step or stand (4 of 20 directions), inside the field;
+    the fences do not move; thin_obstacle's boxes stand still."""
+    from tasks.dynamic_obstacle.config import REDRAW_STEPS, STEP_RANGE
+    from tasks.thin_obstacle.config import NUM_BOXES
+
+    dyn = make_env("dynamic_obstacle", 4, domain_rand__enabled=False)
+    static = make_env("thin_obstacle", 2, domain_rand__enabled=False)
+    assert "moving_obstacles" not in dyn.event_terms and dyn.event_terms["move_boxes"].mode == "interval"
     for env, moves in ((dyn, True), (static, False)):
         before = env.sim.obstacle_state()[0][..., :2].clone()
         for _ in range(5):
-            env.step(torch.zeros(2, 12))
+            env.step(torch.zeros(env.num_envs, 12))
         after = env.sim.obstacle_state()[0][..., :2]
-        moved = (after - before).norm(dim=-1)
-        if moves:
-            speed = moved / (5 * env.control_dt)
-            lo, hi = env.cfg.obstacles.speed
-            assert (speed > lo * 0.5).all() and (speed <= hi + 1e-3).all()
-        else:
+        moved = (after - before).norm(dim=-1)  # [N, 52]
+        if not moves:
             assert torch.equal(after, before)
+            continue
+        assert torch.equal(moved[:, NUM_BOXES:], torch.zeros_like(moved[:, NUM_BOXES:])), "the fences stay"
+        per_step = moved[:, :NUM_BOXES] / 5
+        still = per_step < 1e-6
+        assert still.any() and (~still).any(), "some boxes stand, most move"
+        assert (still.float().mean() < 0.5).item()
+        fast = per_step[~still]  # a box that bounced off the field's border moved less
+        assert (fast <= STEP_RANGE[1] + 1e-4).all() and ((fast >= STEP_RANGE[0] - 1e-4).float().mean() > 0.9), fast
+        rel = after[:, :NUM_BOXES] - env.origin[:, None, :2]
+        assert (rel[..., 1].abs() <= env.cfg.obstacles.y_range[1] + 1e-4).all()
+    # at the 150th step of an episode a box turns back or takes a new direction
+    vel = dyn.obstacle_vel.clone()
+    dyn.episode_length_buf[:] = REDRAW_STEPS - 1
+    dyn.step(torch.zeros(4, 12))
+    changed = (dyn.obstacle_vel[:, :NUM_BOXES] - vel[:, :NUM_BOXES]).norm(dim=-1) > 1e-6
+    assert changed.float().mean() > 0.3
 
+
+def test_thin_obstacle_rugged_is_the_paper_course_on_blocks():
+    from tasks.thin_obstacle.config import NUM_BOXES
+
+    env = make_env("thin_obstacle_rugged", 2, domain_rand__enabled=False)
+    h = env.terrain.heights
+    assert h.max() > 0.08 and h.max() <= 0.10 + 1e-6 and h.min() >= 0.0, "blocks 0-10 cm"
+    assert torch.allclose(env.spawn_pos[:, 2], env.terrain.height_at(env.spawn_pos[:, :2]))
+    xf, half = env.sim.obstacle_state()
+    ground = env.terrain.height_at(xf[:, :NUM_BOXES, :2].reshape(-1, 2)).view(2, NUM_BOXES)
+    assert torch.allclose(xf[:, :NUM_BOXES, 2] - half[:, :NUM_BOXES, 2], ground), "boxes stand on the blocks"
+    assert env.cfg.proprio == "paper" and abs(env.control_dt - 0.04) < 1e-9
