@@ -22,14 +22,8 @@ from rsl_rl.runners import OnPolicyRunner
 from .checkpoints import atomic_save, curriculum_state, list_checkpoints, prune_checkpoints, restore_curriculum
 from .cli import TrainingError, UserError, check_state_dict, load_checkpoint
 from .distributed import check_ranks_in_sync, init_process_group, rank_merging_logger_class, ranks_from_env
-from .runner import (
-    BLIND_SPREAD,
-    TrainingInterrupted,
-    _StopAfterIteration,
-    action_spread,
-    is_out_of_memory,
-    padding_waste,
-)
+from .rollout_stats import BLIND_SPREAD, action_spread, padding_waste
+from .stops import StopAfterIteration, TrainingInterrupted, is_out_of_memory
 
 
 class LocoRunner(OnPolicyRunner):
@@ -169,7 +163,7 @@ class LocoRunner(OnPolicyRunner):
         try:
             with self._sigint_finishes_the_iteration():
                 super().learn(num_learning_iterations, init_at_random_ep_len=init_at_random_ep_len)
-        except _StopAfterIteration as stop:
+        except StopAfterIteration as stop:
             where = (f"final checkpoint {stop.checkpoint}" if stop.checkpoint
                      else "no log folder, so no checkpoint was written")
             sig = self._stop_signal
@@ -233,7 +227,7 @@ class LocoRunner(OnPolicyRunner):
         if runner.logger.writer is not None and runner.logger.log_dir:
             path = os.path.join(runner.logger.log_dir, f"model_{it}.pt")
             runner.save(path)
-        raise _StopAfterIteration(it, path)
+        raise StopAfterIteration(it, path)
 
     def _iteration_in_progress(self) -> int:
         it = self.current_learning_iteration

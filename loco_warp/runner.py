@@ -5,7 +5,6 @@ from __future__ import annotations
 import ast
 import json
 import os
-import signal
 import sys
 
 from .cli import (
@@ -201,77 +200,6 @@ def log_git_state(runner) -> None:
                                and git_work_tree(p)]
 
 
-def is_out_of_memory(e: BaseException) -> bool:
-    """A GPU allocation failure from PyTorch, cuBLAS/cuDNN or Warp (a failed allocation or graph launch)."""
-    import torch
-
-    if isinstance(e, torch.cuda.OutOfMemoryError):
-        return True
-    if not isinstance(e, RuntimeError):
-        return False
-    text = str(e).lower()
-    return ("out of memory" in text or "alloc_failed" in text
-            or ("failed to allocate" in text and "cuda" in text))
-
-
-class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C (SIGINT) or SIGTERM stopped :meth:`~loco_warp.loco_runner.LocoRunner.learn`; the message is one
-    line saying where (``checkpoint``: the final checkpoint written, or None; ``signum``: the signal that
-    stopped it, the second one when a second abandoned the iteration). A KeyboardInterrupt, so callers that do
-    not know it treat it as one; scripts/train.py prints it and exits with :attr:`exit_code` (130 for SIGINT,
-    143 for SIGTERM)."""
-
-    def __init__(self, message: str, checkpoint: str | None = None, signum: int = signal.SIGINT):
-        super().__init__(message)
-        self.checkpoint = checkpoint
-        self.signum = signal.Signals(signum)
-
-    @property
-    def exit_code(self) -> int:
-        """128 + the signal number, as a shell reports a process that the signal ended."""
-        return 128 + int(self.signum)
-
-
-class _StopAfterIteration(BaseException):
-    """Raised by the interrupt check after the iteration that saw Ctrl-C or SIGTERM, once its checkpoint is
-    written."""
-
-    def __init__(self, iteration: int, checkpoint: str | None):
-        super().__init__(iteration, checkpoint)
-        self.iteration, self.checkpoint = iteration, checkpoint
-
-
-BLIND_SPREAD = 1e-4
-"""Action spread below which the policy counts as blind (its mean action the same for every state)."""
-
-
-def action_spread(storage) -> float | None:
-    """Std across envs of the mean action ``tanh(mu)`` of the last rollout, averaged over steps and joints.
-
-    0 means a constant policy (e.g. dead ReLU heads, docs/design.md#elu-mlps), which rsl-rl's
-    ``mean_policy_std`` does not show. None when the storage holds no distribution parameters yet.
-    """
-    params = getattr(storage, "distribution_params", None)
-    if not params:
-        return None
-    mean = params[0]  # [T, N, A] pre-squash mean
-    if mean.dim() != 3 or mean.shape[1] < 2:
-        return None
-    return float(mean.tanh().std(dim=1).mean())
-
-
-def padding_waste(dones) -> float:
-    """Share of the positions rsl-rl's padded recurrent mini-batches would scan that are padding: rsl-rl cuts
-    the rollout's ``[T, N]`` env sequences at every done into trajectories and pads each to the longest (T when
-    any env ran the whole rollout), so ``1 - T N / (K T)`` with K trajectories = N + dones in steps 0..T-2.
-    The packed mini-batches (``train.ppo.packed_trajectories``, the default) scan none of it: this is what
-    they save."""
-    d = dones.reshape(dones.shape[0], -1)
-    n = d.shape[1]
-    k = n + int(d[:-1].bool().sum())
-    return 1.0 - n / k
-
-
 def loco_runner_class():
     """:class:`~loco_warp.loco_runner.LocoRunner`, imported on first use (importing rsl-rl takes seconds; the
     scripts check their inputs first)."""
@@ -313,8 +241,15 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from
 
 def load_into_runner(runner, path: str, ckpt: dict, load_optimizer: bool) -> dict:
     """Load a checkpoint read by :func:`~loco_warp.cli.load_checkpoint` into ``runner``. ``load_optimizer=True``
-    resumes training: optimizer state, iteration counter and the env's curriculum are restored too. Returns
-    the checkpoint's ``infos``."""
+    resumes training: optimizer state, iteration counter and the env's curriculum are restored too; a
+    checkpoint with the weights only (``bank.py --release``) resumes with a fresh optimizer, said on stderr.
+    Returns the checkpoint's ``infos``."""
+    if load_optimizer and "optimizer_state_dict" not in ckpt:
+        print(f"note: {path} holds the weights only (no optimizer state): the optimizer starts fresh",
+              file=sys.stderr)
+        runner.load_dict(path, ckpt, {"actor": True, "critic": True, "optimizer": False, "iteration": True,
+                                      "curriculum": True})
+        return ckpt.get("infos") or {}
     return runner.load_dict(path, ckpt, {"actor": True, "critic": True, "optimizer": load_optimizer,
                                          "iteration": True, "curriculum": load_optimizer})
 

@@ -2,8 +2,8 @@
 all envs.
 
 * :class:`VideoRecorder` renders a color view that follows one env with Newton's ray-traced ``SensorCamera``
-  (the camera of :mod:`loco_warp.snapshot`'s ``third_person.png``: 2.5 m behind, 1.2 m left and 1.5 m above the
-  base, looking 3 m ahead of it), only that env's world, one view per frame. The env's policy depth input (the
+  (1.9 m behind, 1.1 m left and 1.3 m above the base, looking 1.2 m ahead of it), only that env's world, one view
+  per frame, the ground in a checkerboard of Newton's so that motion over it reads. The env's policy depth input (the
   newest frame of the ``depth`` observation stack, white = far) is an inset in the top-right corner and its
   distance walked and collision count are written on the frame. MP4 is encoded by imageio-ffmpeg (libx264),
   GIF by Pillow. :class:`TrainingVideo` records clips of it every N control steps of training (train.py
@@ -29,9 +29,9 @@ from .cli import UserError
 
 VIDEO_FORMATS = (".mp4", ".gif")
 USD_FORMATS = (".usd", ".usda", ".usdc")
-CAMERA_OFFSET = (-2.5, -1.2, 1.5)
-"""Camera position relative to the followed base [m] (world axes)."""
-CAMERA_TARGET = (3.0, 0.0, -0.2)
+CAMERA_OFFSET = (-1.9, -1.1, 1.3)
+"""Camera position relative to the followed base [m] (world axes): close enough that the gait reads at 320x240."""
+CAMERA_TARGET = (1.2, 0.0, -0.05)
 """Point the camera looks at, relative to the followed base [m]."""
 CAMERA_FOV_DEG = 60.0
 """Vertical field of view of the color camera [deg]."""
@@ -116,6 +116,8 @@ class VideoRecorder:
 
         self.camera = SensorCamera(env.sim.model, load_textures=False)
         self.camera.create_default_light(enable_shadows=False)
+        self.camera.default_render_config.enable_textures = True  # the ground's checkerboard
+        self.camera.assign_checkerboard_material(shape_indices=[env.sim.ground_shape], resolution=64, checker_size=32)
         dev = env.device
         self.rays = SensorCamera.compute_camera_rays_pinhole(w, h, fov=math.radians(CAMERA_FOV_DEG),
                                                              device=dev)

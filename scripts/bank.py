@@ -1,12 +1,15 @@
 """Bank a training run's progress in the repository, so that it outlives the machine that trained it.
 
-    python scripts/bank.py RUN_DIR --into pretrained/thin_walls/mamba --where "NVIDIA H200"
+    python scripts/bank.py RUN_DIR --into pretrained/thin_obstacle/mamba_s1 --where "NVIDIA H200" [--release]
 
 ``RUN_DIR`` is a run folder (``config.json``, event files, ``model_<it>.pt``), or a checkpoint file with a
 ``config.json`` and the event files beside it. The bank folder then holds:
 
 - ``model_<it>.pt``: the newest checkpoint, with its optimizer state (``train.py --checkpoint BANK`` resumes it);
-  the previous one is removed only after the new one is in place;
+  the previous one is removed only after the new one is in place. ``--release`` keeps the policy's weights only
+  (actor, critic, iteration, infos; a third of the size for the default mamba): for a run that is done
+  training, so the repository does not grow by the optimizer's state (a resume from it starts a fresh
+  optimizer);
 - ``config.json``: the resolved config of the run that wrote it (``evaluate.py --checkpoint BANK`` reads it);
 - ``runs/<segment>/``: ``config.json`` and event files of every banked segment, so ``plot.py BANK`` draws the
   whole run as one curve (each resumed segment names its parent segment in ``resumed_from``);
@@ -61,6 +64,8 @@ def _write_record(bank: str, record: list[dict]) -> None:
         total_updates += n
         lines.append(f"| {r['segment']} | {r['where']} | {r['num_envs']} | {r['iteration_from']} -> "
                      f"{r['iteration_to']} ({n}) | {steps:,} | {r['wall_clock_s'] / 60:.1f} min |")
+    if record and record[-1].get("release"):
+        lines += ["", "The banked checkpoint holds the weights only (`--release`): a resume starts a fresh optimizer."]
     lines += ["", "Iterations are checkpoint numbers, with the PPO updates each segment ran in brackets: a fresh run's "
               "model_N.pt has run N + 1 (0 ... N), a resumed one goes on at the next.", "",
               f"In all: {total_updates} PPO iterations, {total_steps:,} env-steps.", ""]
@@ -78,8 +83,15 @@ def _updates(entry: dict, first: bool) -> int:
     return entry["iteration_to"] - entry["iteration_from"] + int(fresh)
 
 
-def bank_run(source: str, bank: str, where: str) -> str:
-    """File ``source`` (run folder or checkpoint) into ``bank``; returns the banked checkpoint's path."""
+OPTIMIZER_KEY = "optimizer_state_dict"
+"""The checkpoint entry ``--release`` leaves out (rsl-rl's optimizer state)."""
+
+
+def bank_run(source: str, bank: str, where: str, release: bool = False) -> str:
+    """File ``source`` (run folder or checkpoint) into ``bank``; returns the banked checkpoint's path. With
+    ``release`` the banked file holds the weights only (no optimizer state)."""
+    import torch
+
     from loco_warp.cli import load_checkpoint, resolve_checkpoint
 
     ckpt_path = resolve_checkpoint(source)
@@ -111,7 +123,10 @@ def bank_run(source: str, bank: str, where: str) -> str:
     # The new checkpoint lands under a temporary name, then replaces the old ones: never no checkpoint.
     dest = os.path.join(bank, f"model_{it}.pt")
     tmp = dest + ".tmp"
-    shutil.copy2(ckpt_path, tmp)
+    if release:
+        torch.save({k: v for k, v in ckpt.items() if k != OPTIMIZER_KEY}, tmp)
+    else:
+        shutil.copy2(ckpt_path, tmp)
     os.replace(tmp, dest)
     for old in glob.glob(os.path.join(bank, "model_*.pt")):
         if os.path.abspath(old) != os.path.abspath(dest):
@@ -125,7 +140,7 @@ def bank_run(source: str, bank: str, where: str) -> str:
     entry = {"segment": segment, "where": where, "num_envs": int(cfg["env"]["num_envs"]) * ranks,
              "num_steps_per_env": int(cfg["rsl_rl"]["num_steps_per_env"]),
              "iteration_from": start, "iteration_to": it, "updates": it - start + (0 if resumed else 1),
-             "wall_clock_s": max(0.0, wall - parent_wall)}
+             "wall_clock_s": max(0.0, wall - parent_wall), "release": bool(release)}
     _write_record(bank, [*earlier, entry])
     return dest
 
@@ -135,8 +150,10 @@ def main() -> None:
     p.add_argument("source", help="run folder or checkpoint file")
     p.add_argument("--into", required=True, help="bank folder, e.g. pretrained/thin_walls/mamba")
     p.add_argument("--where", required=True, help="device that trained it, e.g. 'NVIDIA H200' or '2-core CPU'")
+    p.add_argument("--release", action="store_true",
+                   help="keep the weights only, no optimizer state (a run that is done training)")
     args = p.parse_args()
-    print(f"banked {bank_run(args.source, args.into, args.where)}")
+    print(f"banked {bank_run(args.source, args.into, args.where, release=args.release)}")
 
 
 if __name__ == "__main__":

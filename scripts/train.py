@@ -32,7 +32,6 @@ from loco_warp.cli import (
 )
 from loco_warp.distributed import backend_for, ranks_from_env, setup_rank
 from loco_warp.runner import (
-    TrainingInterrupted,
     build_configs,
     check_log_writer,
     load_into_runner,
@@ -41,6 +40,7 @@ from loco_warp.runner import (
     save_run_config,
     saved_activation,
 )
+from loco_warp.stops import TrainingInterrupted
 from loco_warp.train_cfg import LOGGERS
 from loco_warp.video import TrainingVideo, clip_format, parse_size
 

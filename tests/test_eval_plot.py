@@ -555,3 +555,27 @@ def test_bank_keeps_the_newest_checkpoint_and_the_whole_curve_of_a_resumed_run(s
     (bad / "config.json").write_text((child / "config.json").read_text())
     _one_line_error(run("bank.py", str(bad), "--into", str(bank), "--where", "CPU"), "model_9.pt")
     assert [os.path.basename(p) for p in glob.glob(str(bank / "model_*.pt"))] == ["model_3.pt"]
+
+
+def test_release_bank_keeps_the_weights_only_and_resumes_with_a_fresh_optimizer(seeds, tmp_path):
+    import torch
+
+    _, runs = seeds
+    full, release = tmp_path / "full", tmp_path / "release"
+    for bank, extra in ((full, []), (release, ["--release"])):
+        r = run("bank.py", runs[1], "--into", str(bank), "--where", "CPU", *extra)
+        assert r.returncode == 0, r.stderr[-3000:]
+    (f,), (g,) = glob.glob(str(full / "model_*.pt")), glob.glob(str(release / "model_*.pt"))
+    a, b = (torch.load(p, weights_only=False, map_location="cpu") for p in (f, g))
+    assert "optimizer_state_dict" in a and "optimizer_state_dict" not in b
+    assert set(b) == set(a) - {"optimizer_state_dict"} and b["iter"] == a["iter"]
+    for part in ("actor_state_dict", "critic_state_dict"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part])
+    assert os.path.getsize(g) < os.path.getsize(f)
+    assert json.loads((release / "record.json").read_text())[-1]["release"] is True
+    assert "weights only" in (release / "RECORD.md").read_text()
+    r = run("train.py", "--task", "thin_walls", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu",
+            "--policy", "proprio_mlp", "--checkpoint", str(release), "--log_dir", str(tmp_path / "cont"), *FAST)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "holds the weights only (no optimizer state): the optimizer starts fresh" in r.stderr
+    assert glob.glob(str(tmp_path / "cont" / "model_*.pt"))

@@ -19,7 +19,8 @@ from conftest import run_script_in_process as _script
 
 import loco_warp.checkpoints as checkpoints
 from loco_warp.checkpoints import list_checkpoints, read_checkpoint
-from loco_warp.runner import TrainingInterrupted, build_configs, make_runner
+from loco_warp.runner import build_configs, make_runner
+from loco_warp.stops import TrainingInterrupted
 from loco_warp.train_cfg import ModelCfg
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -35,7 +35,7 @@ def test_action_spread_reads_a_blind_policy_as_zero(small_env, tmp_path):
     """Model/action_spread: 0 for a constant mean action (dead heads), > 0 for a state-dependent one."""
     from types import SimpleNamespace
 
-    from loco_warp.runner import action_spread
+    from loco_warp.rollout_stats import action_spread
 
     t, n, a = 8, 4, 12
     varying = torch.randn(t, n, a)
@@ -58,7 +58,7 @@ def test_action_spread_reads_a_blind_policy_as_zero(small_env, tmp_path):
 
 
 def test_padding_waste_counts_the_split_trajectories():
-    from loco_warp.runner import padding_waste
+    from loco_warp.rollout_stats import padding_waste
 
     dones = torch.zeros(24, 4, 1)
     assert padding_waste(dones) == 0.0
