@@ -207,6 +207,20 @@ class EventTerm:
 
 
 @dataclass(kw_only=True)
+class CurriculumTerm:
+    """One named curriculum: ``func(env, env_mask, **params)`` at every reset, for the envs in ``env_mask`` ``[N]``
+    (bool), before they are placed and their events run (mjlab's ``CurriculumTermCfg``). It moves the env's
+    difficulty state (e.g. ``env.obstacle_density``, ``env.tile_row``) from the finished episodes' outcome or the
+    learning iteration (``env.learning_iteration``)."""
+
+    func: Callable[..., Any]
+    """``func(env, env_mask, **params) -> None``; must leave the per-env state of envs outside ``env_mask``
+    untouched."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``func``."""
+
+
+@dataclass(kw_only=True)
 class TerminationCfg:
     """Episode ends: the default termination terms (``loco_warp.mdp.default_terminations``: ``fall`` and ``stuck``
     terminate, ``time_out`` truncates) take the thresholds below; ``terms`` adds, replaces or removes terms."""
@@ -305,6 +319,9 @@ class EnvCfg:
     """The task's events, run after the defaults (``loco_warp.mdp.default_events``: the reset events ``obstacles``,
     then ``domain_rand``, and the interval event ``moving_obstacles``); a term of the same name replaces the
     default's in its place, None removes it."""
+    curricula: dict[str, CurriculumTerm | None] = field(default_factory=dict)
+    """The task's curricula, run after the defaults (``loco_warp.mdp.default_curricula``: ``obstacle_density``,
+    then ``terrain_levels``); a term of the same name replaces the default's in its place, None removes it."""
     steps_per_iteration: int = 24
     """Control steps per learning iteration (set by the runner; drives the curricula)."""
     proprio: str = "base"

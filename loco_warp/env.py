@@ -91,6 +91,8 @@ class LocoEnv(VecEnv):
         """Resolved termination terms: the defaults with the task's ``terminations.terms`` applied."""
         self.event_terms = mdp.event_terms(cfg.events)
         """Resolved events, in the order they run: the defaults with the task's ``events`` applied."""
+        self.curriculum_terms = mdp.curriculum_terms(cfg.curricula)
+        """Resolved curricula, in the order they run at every reset: the defaults with the task's ``curricula``."""
         self._reset_events = [t for t in self.event_terms.values() if t.mode == "reset"]
         self._interval_events = [t for t in self.event_terms.values() if t.mode == "interval"]
         self._failure_terms = [(k, t) for k, t in self.termination_terms.items() if not t.time_out]
@@ -402,18 +404,9 @@ class LocoEnv(VecEnv):
         return self.common_step_counter // max(1, self.cfg.steps_per_iteration)
 
     def _update_curricula(self, mask: torch.Tensor) -> None:
-        oc = self.cfg.obstacles
-        frac = min(1.0, self.learning_iteration / max(1, oc.density_ramp_iterations))
-        self.obstacle_density = oc.density[0] + (oc.density[1] - oc.density[0]) * frac
-        tc = self.cfg.terrain
-        if self.terrain.flat or not tc.curriculum:
-            return
-        # legged_gym's rule: promote envs that walked more than half a tile, demote those under a quarter of it.
-        walked = self.progress
-        up = mask & (walked > 0.5 * self.terrain.length) & (self.episode_length_buf > 0)
-        down = mask & (walked < 0.25 * self.terrain.length) & (self.episode_length_buf > 0) & ~up
-        row = self.tile_row + up.long() - down.long()
-        self.tile_row = torch.where(mask, row.clamp(0, self.terrain.num_rows - 1), self.tile_row)
+        """Run the curriculum terms (:attr:`curriculum_terms`) for the envs in ``mask [N]`` about to be reset."""
+        for term in self.curriculum_terms.values():
+            term.func(self, mask, **term.params)
 
     def _reset_envs(self, mask: torch.Tensor) -> None:
         """Reset the envs in ``mask [N]`` (bool); every other env is left untouched."""

@@ -4,11 +4,13 @@
 * termination terms ``term(env, **params) -> [N]`` bool, each a failure or a time-out (:func:`termination_terms`;
   defaults :func:`default_terminations`);
 * events ``event(env, env_mask, **params)``: reset events run in order for the envs being reset, interval
-  events every few control steps for all envs (:func:`event_terms`; defaults :func:`default_events`).
+  events every few control steps for all envs (:func:`event_terms`; defaults :func:`default_events`);
+* curricula ``curriculum(env, env_mask, **params)``, run at every reset before the events
+  (:func:`curriculum_terms`; defaults :func:`default_curricula`).
 
-A task adds, replaces (same name) or removes (None, for terminations and events) terms in its config:
-``EnvCfg.rewards``, ``EnvCfg.terminations.terms``, ``EnvCfg.events``. Terms are batched over envs (torch) and
-must not synchronise with the host.
+A task adds, replaces (same name) or removes (None, for terminations, events and curricula) terms in its config:
+``EnvCfg.rewards``, ``EnvCfg.terminations.terms``, ``EnvCfg.events``, ``EnvCfg.curricula``. Terms are batched
+over envs (torch) and must not synchronise with the host.
 
 Rewards
 -------
@@ -369,4 +371,49 @@ def event_terms(extra: dict) -> dict:
             raise ValueError(f"event '{name}': mode must be one of {', '.join(EVENT_MODES)}, got '{term.mode}'")
         if not isinstance(term.interval_steps, int) or term.interval_steps < 1:
             raise ValueError(f"event '{name}': interval_steps must be an integer >= 1, got {term.interval_steps!r}")
+    return terms
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Curricula: ``curriculum(env, env_mask, **params)``
+def obstacle_density_ramp(env, env_mask: torch.Tensor) -> None:
+    """``env.obstacle_density`` (one value for all envs) ramps linearly from ``ObstacleCfg.density[0]`` to
+    ``density[1]`` over ``density_ramp_iterations`` learning iterations (``env.learning_iteration``)."""
+    oc = env.cfg.obstacles
+    frac = min(1.0, env.learning_iteration / max(1, oc.density_ramp_iterations))
+    env.obstacle_density = oc.density[0] + (oc.density[1] - oc.density[0]) * frac
+
+
+def terrain_levels(env, env_mask: torch.Tensor, promote: float = 0.5, demote: float = 0.25) -> None:
+    """legged_gym's terrain curriculum (``TerrainCfg.curriculum``; nothing on flat ground): an env of
+    ``env_mask`` that walked more than ``promote`` of a tile's length moves one tile row up (harder), one that
+    walked less than ``demote`` of it one row down."""
+    tc = env.cfg.terrain
+    if env.terrain.flat or not tc.curriculum:
+        return
+    walked = env.progress
+    up = env_mask & (walked > promote * env.terrain.length) & (env.episode_length_buf > 0)
+    down = env_mask & (walked < demote * env.terrain.length) & (env.episode_length_buf > 0) & ~up
+    row = env.tile_row + up.long() - down.long()
+    env.tile_row = torch.where(env_mask, row.clamp(0, env.terrain.num_rows - 1), env.tile_row)
+
+
+def default_curricula() -> dict:
+    """The default curricula, in order: ``obstacle_density`` (:func:`obstacle_density_ramp`) and
+    ``terrain_levels`` (:func:`terrain_levels`)."""
+    from .config import CurriculumTerm
+
+    return {"obstacle_density": CurriculumTerm(func=obstacle_density_ramp),
+            "terrain_levels": CurriculumTerm(func=terrain_levels)}
+
+
+def curriculum_terms(extra: dict) -> dict:
+    """The default curricula with the task's ``extra`` applied by name: a new name runs after the defaults, a
+    known one is replaced in its place, None removes it."""
+    terms = default_curricula()
+    for name, term in extra.items():
+        if term is None:
+            terms.pop(name, None)
+        else:
+            terms[name] = term
     return terms
