@@ -4,7 +4,8 @@
         [--episodes 10] [--num_envs 16] [--max_steps N] [--video FILE.mp4|FILE.gif [--video_env 0]
         [--video_steps N] [--video_every 2] [--video_size 320x240]] [--viewer usd FILE.usd]
 
-Without --checkpoint or --load_run the newest checkpoint of the newest run of the task is used. A checkpoint trained on
+Without --checkpoint or --load_run the newest checkpoint of the newest run of the task is used. Without --task a
+--checkpoint plays on the task it was trained on (its config.json), else on thin_obstacle. A checkpoint trained on
 one task can be evaluated on another with the same observation spaces (zero-shot transfer).
 
 --video records a third-person color view following one env (ray traced, that env only) with its depth input
@@ -24,7 +25,7 @@ import time
 
 import torch
 
-from loco_warp.cli import UserError, make_parser, positive_int, run_main
+from loco_warp.cli import UserError, make_parser, positive_int, resolve_checkpoint, run_config_of, run_main
 from loco_warp.runner import (
     build_configs,
     check_obs_compatible,
@@ -34,6 +35,17 @@ from loco_warp.runner import (
     make_runner,
 )
 from loco_warp.video import UsdRecorder, VideoRecorder, check_usd_path, parse_size, video_format
+
+
+def training_task(checkpoint: str | None) -> str | None:
+    """The task a ``--checkpoint`` file or run folder was trained on (its config.json), or None (also for a
+    checkpoint that does not exist: that error comes with the checkpoint's loading, after the options' checks)."""
+    if checkpoint is None:
+        return None
+    try:
+        return (run_config_of(resolve_checkpoint(checkpoint)) or {}).get("task")
+    except UserError:
+        return None
 
 
 def main() -> None:
@@ -58,7 +70,10 @@ def main() -> None:
                    help="sample the actions as in training instead of taking the mean action")
     p.add_argument("--noise_scale", type=float, default=None, metavar="S",
                    help="with sampled actions, multiply the action-noise std by S (implies --stochastic)")
+    p.set_defaults(task=None)  # unset: the checkpoint's training task (thin_obstacle without a checkpoint)
     args = p.parse_args()
+    if args.task is None:
+        args.task = training_task(args.checkpoint if args.load_run is None else None) or "thin_obstacle"
     if args.noise_scale is not None and not (0 < args.noise_scale < float("inf")):
         raise UserError(f"--noise_scale must be a finite number > 0, got {args.noise_scale}")
     if args.num_envs is None:

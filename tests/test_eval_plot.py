@@ -298,17 +298,21 @@ def test_met_obstacle_flags_episodes_that_reached_the_nearest_obstacle():
 
 # ---------------------------------------------------------------------------------------------------------------
 # Scripts end to end (two tiny seeds of one policy)
-@pytest.fixture(scope="module")
-def seeds(tmp_path_factory):
-    root = tmp_path_factory.mktemp("logs")
+def _train_two_seeds(root, task: str, iterations: int) -> tuple:
+    """Two tiny proprio_mlp runs (seeds 1, 2, 4 envs) of ``task`` under ``root``; ``(root, [run folders])``."""
     for seed in (1, 2):
-        r = run("train.py", "--task", "thin_walls", "--num_envs", "4", "--max_iterations", "2", "--device", "cpu",
-                "--policy", "proprio_mlp", "--seed", str(seed), "--run_name", f"s{seed}", "--log_root", str(root),
-                *FAST)
+        r = run("train.py", "--task", task, "--num_envs", "4", "--max_iterations", str(iterations), "--device",
+                "cpu", "--policy", "proprio_mlp", "--seed", str(seed), "--run_name", f"s{seed}", "--log_root",
+                str(root), *FAST)
         assert r.returncode == 0, r.stderr[-3000:]
-    runs = sorted(glob.glob(str(root / "thin_walls" / "*")))
+    runs = sorted(glob.glob(str(root / task / "*")))
     assert len(runs) == 2
     return root, runs
+
+
+@pytest.fixture(scope="module")
+def seeds(tmp_path_factory):
+    return _train_two_seeds(tmp_path_factory.mktemp("logs"), "thin_walls", 2)
 
 
 def _check_run(run, episodes, num_envs):
@@ -390,15 +394,7 @@ def test_evaluate_zero_shot_on_rugged_and_refused_when_spaces_differ(seeds, tmp_
 @pytest.fixture(scope="module")
 def paper_seeds(tmp_path_factory):
     """Two tiny proprio_mlp runs (seeds 1, 2) trained on thin_obstacle, the task the paper's tables are about."""
-    root = tmp_path_factory.mktemp("paper_logs")
-    for seed in (1, 2):
-        r = run("train.py", "--task", "thin_obstacle", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu",
-                "--policy", "proprio_mlp", "--seed", str(seed), "--run_name", f"s{seed}", "--log_root", str(root),
-                *FAST)
-        assert r.returncode == 0, r.stderr[-3000:]
-    runs = sorted(glob.glob(str(root / "thin_obstacle" / "*")))
-    assert len(runs) == 2
-    return root, runs
+    return _train_two_seeds(tmp_path_factory.mktemp("paper_logs"), "thin_obstacle", 1)
 
 
 def test_table_paper_from_two_tiny_banks_and_again_from_their_eval_json(paper_seeds, tmp_path):
