@@ -148,7 +148,7 @@ def bank_run(source: str, bank: str, where: str, release: bool = False) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", help="run folder or checkpoint file")
-    p.add_argument("--into", required=True, help="bank folder, e.g. pretrained/thin_walls/mamba")
+    p.add_argument("--into", required=True, help="bank folder, e.g. pretrained/thin_obstacle/mamba_s1")
     p.add_argument("--where", required=True, help="device that trained it, e.g. 'NVIDIA H200' or '2-core CPU'")
     p.add_argument("--release", action="store_true",
                    help="keep the weights only, no optimizer state (a run that is done training)")

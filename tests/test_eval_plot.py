@@ -290,9 +290,12 @@ def test_met_obstacle_flags_episodes_that_reached_the_nearest_obstacle():
     nearest = torch.where(env.obstacle_active, front, torch.full_like(front, 1e9)).min(1).values
     assert env.obstacle_active.any(1).all() and (nearest > 0.5).all()
     env.collisions.zero_()
+    env.collisions_force.zero_()
     env.sim.joint_q[:, 0] = env.origin[:, 0] + nearest + torch.tensor([-0.4, -0.2, 2.0])  # short / within 0.3 / past
     assert env._met_obstacle().tolist() == [False, True, True]
-    env.collisions[0] = 1.0  # a collision always counts
+    env.collisions[0] = 1.0  # a body on the ground is no obstacle met
+    assert env._met_obstacle().tolist() == [False, True, True]
+    env.collisions_force[0] = 1.0  # an obstacle touched always counts
     assert env._met_obstacle().tolist() == [True, True, True]
 
 

@@ -134,7 +134,7 @@ def test_committed_old_format_run_maps_and_plays(tmp_path):
     """The first banked segment of pretrained/thin_walls/mamba was saved with train.policy_kwargs: the banked
     checkpoint beside that config loads and plays (play.py only reads the run folder), and the bank plays one
     whole episode."""
-    old_cfg = os.path.join(PRETRAINED, "runs", "thin_walls_mamba_cpu64_seed3", "config.json")
+    old_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
     with open(old_cfg) as f:
         saved = json.load(f)
     assert "policy_kwargs" in saved["train"] and "model" not in saved["train"]  # the old format

@@ -35,9 +35,9 @@ def test_default_terms_take_the_termination_cfg_thresholds():
 
 
 def test_default_events_and_overrides():
-    assert list(mdp.event_terms({})) == ["obstacles", "domain_rand"]
+    assert list(mdp.event_terms({})) == ["obstacles", "domain_rand", "moving_obstacles"]
     ev = EventTerm(func=lambda env, env_mask: None)
-    assert list(mdp.event_terms({"push": ev, "obstacles": None})) == ["domain_rand", "push"]
+    assert list(mdp.event_terms({"push": ev, "obstacles": None})) == ["domain_rand", "moving_obstacles", "push"]
     assert mdp.event_terms({"domain_rand": ev})["domain_rand"] is ev
 
 
@@ -157,7 +157,7 @@ def test_a_task_adds_replaces_and_removes_terms_without_library_edits():
     finally:
         registry._TASKS.pop("_custom_terms")
     assert list(env.termination_terms) == ["fall", "time_out", "out_of_bounds"]
-    assert list(env.event_terms) == ["obstacles", "record"]
+    assert list(env.event_terms) == ["obstacles", "moving_obstacles", "record"]
     assert len(resets) == 1 and resets[0].all()  # the initial reset ran the task's event
     assert (env.kp == env.robot.stiffness).all()  # domain_rand removed although domain_rand.enabled
     assert not env.shapes_changed  # the obstacles' change was notified

@@ -19,7 +19,7 @@ import loco_warp.video as video
 from loco_warp.runner import git_work_tree, log_git_state
 from loco_warp.train_cfg import TrainCfg, to_rsl_rl, writer_cfg
 
-SMALL = ["--task", "thin_obstacle", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
+SMALL = ["--task", "thin_walls", "--num_envs", "4", "--device", "cpu", "--policy", "proprio_mlp",
          "--set", "env.episode_length=40", "env.camera.enabled=False", "train.num_steps_per_env=4",
          "train.ppo.num_learning_epochs=1", "train.ppo.min_mini_batches=2", "train.model.proprio_hidden=(32,)",
          "train.model.head_hidden=(32,)"]
@@ -32,7 +32,7 @@ def video_run(tmp_path_factory):
     r = run_script("train.py", *SMALL, "--max_iterations", "2", "--log_root", str(root), "--headless",
                    "--video", "--video_interval", "4", "--video_length", "3", "--video_size", "64x48")
     assert r.returncode == 0, r.stderr[-3000:]
-    (run,) = glob.glob(str(root / "thin_obstacle" / "*"))
+    (run,) = glob.glob(str(root / "thin_walls" / "*"))
     return str(root), run, r.stdout
 
 
@@ -84,7 +84,7 @@ def test_load_run_with_a_checkpoint_name_resumes_from_that_file(video_run):
                    os.path.basename(run), "--checkpoint", "model_0.pt")
     assert r.returncode == 0, r.stderr[-3000:]
     assert f"resumed from {os.path.join(run, 'model_0.pt')} (iteration 0" in r.stdout
-    (new,) = set(glob.glob(os.path.join(root, "thin_obstacle", "*"))) - {run}
+    (new,) = set(glob.glob(os.path.join(root, "thin_walls", "*"))) - {run}
     with open(os.path.join(new, "config.json")) as f:
         resumed = json.load(f)["resumed_from"]
     assert resumed["checkpoint"] == os.path.abspath(os.path.join(run, "model_0.pt")) and resumed["iteration"] == 0
@@ -144,7 +144,7 @@ def test_wandb_logger_gets_the_project_name(tmp_path, monkeypatch, capsys):
     code, out, err = _script("train.py", *SMALL, "--max_iterations", "1", "--log_root", str(root), "--logger",
                              "wandb", "--log_project_name", "quadrupeds", capsys=capsys)
     assert code == 0, err[-3000:]
-    (run,) = glob.glob(str(root / "thin_obstacle" / "*"))
+    (run,) = glob.glob(str(root / "thin_walls" / "*"))
     assert [(i["project"], i["name"]) for i in fake.inits] == [("quadrupeds", os.path.basename(run))]
     assert any("Loss/surrogate" in entry for entry in fake.logged) and fake.finished == [0]
     assert "model_0.pt" in fake.saved

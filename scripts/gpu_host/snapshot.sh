@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # usage: bash scripts/gpu_host/snapshot.sh [BANK ...]   (on the CPU machine, from the repository root)
 # Builds .gpusrc, the code a GPU window runs: the committed HEAD (git archive), with only the banks named (e.g.
-# pretrained/thin_walls/transformer; none named: no bank) and the kernel cache .gpucache/wcache.tgz (kept from
+# pretrained/thin_obstacle/transformer_s1; none named: no bank) and the kernel cache .gpucache/wcache.tgz (kept from
 # the previous .gpusrc, or taken from ./.gpucache). Then it checks the carry limit: a device call carries the
 # working tree with it, and the tracked banks (pretrained/) plus a 46 MiB wheel part exceed 64 MiB, so it says
 # when pretrained/ must be moved out of the working tree for the calls (and moved back after them).
