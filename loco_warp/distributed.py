@@ -100,6 +100,16 @@ def init_process_group(ranks: Ranks, device: str) -> None:
         dist.init_process_group(backend=backend_for(device), rank=ranks.rank, world_size=ranks.world_size)
 
 
+def shutdown_process_group() -> None:
+    """Leave the process group (``destroy_process_group``) if this process joined one. Call it before the process
+    exits: a gloo group left to the interpreter's teardown can abort a rank (``terminate called without an active
+    exception``) after its work is done."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
 def setup_rank(ranks: Ranks, env_cfg, device: str | None) -> None:
     """What a script does first on each rank: put ``env_cfg`` on this rank's device with seed ``seed + rank``, join
     the process group, and silence stdout on every rank but 0 (errors still reach stderr)."""

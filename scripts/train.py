@@ -30,7 +30,7 @@ from loco_warp.cli import (
     run_config_of,
     run_main,
 )
-from loco_warp.distributed import backend_for, ranks_from_env, setup_rank
+from loco_warp.distributed import backend_for, ranks_from_env, setup_rank, shutdown_process_group
 from loco_warp.runner import (
     build_configs,
     check_log_writer,
@@ -147,6 +147,8 @@ def main() -> None:
     finally:
         if video is not None:
             video.close()  # a clip in progress is finished, shorter
+        if ranks is not None:
+            shutdown_process_group()
 
 
 if __name__ == "__main__":

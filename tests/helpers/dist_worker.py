@@ -18,7 +18,13 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
 
-from loco_warp.distributed import _sum_count, init_process_group, rank_device, ranks_from_env  # noqa: E402
+from loco_warp.distributed import (  # noqa: E402
+    _sum_count,
+    init_process_group,
+    rank_device,
+    ranks_from_env,
+    shutdown_process_group,
+)
 from loco_warp.runner import build_configs, make_env, make_runner  # noqa: E402
 
 
@@ -60,6 +66,7 @@ def main() -> None:
     runner.learn(2, init_at_random_ep_len=True)
     with open(os.path.join(out, f"rank{ranks.rank}.json"), "w") as f:
         json.dump(record, f)
+    shutdown_process_group()
 
 
 if __name__ == "__main__":
