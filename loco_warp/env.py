@@ -292,8 +292,7 @@ class LocoEnv(VecEnv):
         ``collisions`` is the paper's (the reference code's) count: a control step counts once if, in its last
         physics step, any robot shape touches an obstacle or any robot shape but a foot touches the ground.
         ``collisions_force`` counts the steps with a robot-obstacle force above ``terminations.collision_force``."""
-        self.obstacle_force, self.trunk_ground_force = self.sim.contact_forces()
-        touch_obstacle, body_on_ground = self.sim.contact_touches()
+        self.obstacle_force, self.trunk_ground_force, touch_obstacle, body_on_ground = self.sim.contact_summary()
         self.collisions += (touch_obstacle | body_on_ground).float()
         in_contact = self.obstacle_force > self.cfg.terminations.collision_force
         self.collisions_force += in_contact.float()

@@ -332,20 +332,27 @@ class Simulation:
         )
         return self.depth
 
-    def contact_forces(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(robot-obstacle force magnitude ``[N]``, base-ground force magnitude ``[N]``) [N]."""
+    def contact_summary(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Everything the env reads of the last physics step's contacts, from one pass over the sensor:
+        (robot-obstacle force magnitude ``[N]`` [N], base-ground force magnitude ``[N]`` [N], any robot shape
+        touches an obstacle ``[N]`` bool, any robot shape but a foot touches the ground ``[N]`` bool); a touch
+        is a contact with a non-zero force, however small."""
         f = torch.linalg.vector_norm(self.force_matrix, dim=-1)  # [N, S, C]
         obstacle = (f * self._is_obstacle_col).sum(dim=(1, 2))
         ground = (f * (self._is_ground_col & self.base_shape_mask[None, :, None])).sum(dim=(1, 2))
-        return obstacle, ground
+        touch = f > 0.0
+        touch_obstacle = (touch & self._is_obstacle_col).flatten(1).any(dim=1)
+        body_on_ground = (touch & self._is_ground_col & ~self.foot_shape_mask[None, :, None]).flatten(1).any(dim=1)
+        return obstacle, ground, touch_obstacle, body_on_ground
+
+    def contact_forces(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(robot-obstacle force magnitude ``[N]``, base-ground force magnitude ``[N]``) [N]."""
+        return self.contact_summary()[:2]
 
     def contact_touches(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(any robot shape touches an obstacle ``[N]`` bool, any non-foot robot shape touches the ground ``[N]``
-        bool) in the last physics step: a contact with a non-zero force, however small."""
-        f = torch.linalg.vector_norm(self.force_matrix, dim=-1) > 0.0  # [N, S, C]
-        obstacle = (f & self._is_obstacle_col).flatten(1).any(dim=1)
-        ground = (f & self._is_ground_col & ~self.foot_shape_mask[None, :, None]).flatten(1).any(dim=1)
-        return obstacle, ground
+        bool) in the last physics step (:meth:`contact_summary`)."""
+        return self.contact_summary()[2:]
 
     # ------------------------------------------------------------------------------------------
     def reset_worlds(self, mask: torch.Tensor) -> None:
