@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import time
@@ -36,8 +37,9 @@ def repo(tmp_path: Path) -> Path:
     return r
 
 
-def _snapshot(repo: Path, *banks: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", str(GPU_HOST / "snapshot.sh"), *banks], cwd=repo, capture_output=True, text=True)
+def _snapshot(repo: Path, *banks: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(GPU_HOST / "snapshot.sh"), *banks], cwd=repo, capture_output=True, text=True,
+                          env=None if env is None else {**os.environ, **env})
 
 
 def test_snapshot_keeps_named_banks_and_cache_only(repo: Path):
@@ -70,6 +72,22 @@ def test_snapshot_warns_over_the_carry_limit(repo: Path):
     assert r.returncode == 0, r.stderr
     assert "over the 64 MiB carry limit" in r.stdout
     assert not (repo / ".gpusrc" / "pretrained").exists()
+
+
+def test_snapshot_carry_limit_is_a_parameter(repo: Path):
+    big = repo / "pretrained" / "t" / "mamba" / "model_10.pt"
+    with open(big, "wb") as f:
+        f.truncate(70 * 1024 * 1024)  # sparse: 70 MiB of tracked banks
+    _git(repo, "add", ".")
+    _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "big")
+    r = _snapshot(repo, env={"CARRY_LIMIT_MIB": "200"})
+    assert r.returncode == 0, r.stderr
+    assert "carry limit" not in r.stdout
+    r = _snapshot(repo, env={"CARRY_LIMIT_MIB": "32"})
+    assert "over the 32 MiB carry limit" in r.stdout
+    r = _snapshot(repo, env={"CARRY_LIMIT_MIB": "lots"})
+    assert r.returncode == 2
+    assert "CARRY_LIMIT_MIB must be a positive number of MiB" in r.stderr
 
 
 def test_newest_ckpt_orders_by_number(tmp_path: Path):

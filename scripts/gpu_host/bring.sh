@@ -2,7 +2,7 @@
 # usage: bash scripts/gpu_host/bring.sh SECONDS   (run from the repository root)
 # Like poll.sh (waits up to SECONDS, prints each run's last iteration summary), but brings every run back as
 # separate files that fit the transfer limits: $OUT/NAME.pt (its newest checkpoint) and $OUT/NAME.tgz (its
-# config.json, event files and log). On the CPU machine, scripts/bank.py files them into pretrained/.
+# config.json, event files and log). On the local machine, scripts/bank.py files them into pretrained/.
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 OUT_SAVED=${OUT:-}

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# On the CPU machine, after a poll.sh call: unpack the runs it brought back and keep each run's newest
-# checkpoint (with config.json) in .gpuckpt/NAME/ for the next session's --checkpoint.
+# On the local machine, after a poll.sh call: unpack the runs it brought back and keep each run's newest
+# checkpoint (with config.json) in .gpuckpt/NAME/ for the next run's --checkpoint.
 # usage: bash scripts/gpu_host/keep.sh FILES_AT/pack.tgz [DEST]   (run from the repository root; DEST
 # defaults to ../gpu/runs, outside the checkout; an existing DEST/<run> is extended, never overwritten)
 set -euo pipefail

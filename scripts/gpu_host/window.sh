@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# One short GPU window used whole: check the scan kernels on CUDA, time the default against the scan levers
-# (model_stats.py, mamba, 4096 envs), then start the training with the fastest variant that passed the checks
-# (the default unless a lever is >= 3% faster on the mini-batch), and poll it until SECONDS after the start.
+# One command that uses a short stretch of GPU time whole: check the scan kernels on CUDA, time the default
+# against the scan levers (model_stats.py, mamba, 4096 envs), then start the training with the fastest variant that
+# passed the checks (the default unless a lever is >= 3% faster on the mini-batch), and poll it until SECONDS after
+# the start.
 # usage: bash scripts/gpu_host/window.sh NAME SECONDS [train.py args ...]   (repository root, after the staged wheels are unpacked)
 #        NAME "-": check and time only, start nothing
 # output: $OUT/window.txt (checks, timings, choice) and, from poll.sh, $OUT/pack.tgz
