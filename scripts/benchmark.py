@@ -21,6 +21,15 @@ times the full PPO iteration with 1 process, then under ``torchrun --nproc_per_n
 --distributed``'s set-up: ``--num_envs`` per GPU, gradients all-reduced) for every K of ``--ranks``, one after
 another in this call, and prints env-steps/s per GPU and in all and the scaling efficiency against 1 process.
 With ``--device cpu`` the ranks are CPU processes (gloo).
+
+Levers, same device, one call (docs/benchmarking.md#levers):
+
+    python scripts/benchmark.py --num_envs 1024 --ppo_only --iterations 4 --compare default,amp,compile
+
+times ``--iterations`` PPO iterations of every lever (presets in ``loco_warp.benchmarks.LEVERS``; ad hoc with
+``--lever NAME=PATH=VALUE;PATH=VALUE``), one warm-up each, interleaved in rounds, and prints a markdown table:
+iteration, collection and update seconds, the phases' shares, env-steps/s and the speed-up over the first lever
+(``--json PATH`` writes the figures too). ``--compare`` times only PPO iterations (``--ppo_only`` is implied).
 """
 
 from __future__ import annotations
@@ -35,7 +44,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch
 import warp as wp
 
-from loco_warp.cli import UserError, make_parser, positive_int, run_main
+from loco_warp.benchmarks import LEVERS, compare_levers, format_table, parse_levers
+from loco_warp.cli import TrainingError, UserError, make_parser, positive_int, run_main
 from loco_warp.config import to_dict
 from loco_warp.distributed import ranks_from_env, setup_rank
 from loco_warp.env import resolve_device
@@ -79,9 +89,18 @@ def main() -> None:
                         "(one per GPU) for each K, e.g. 1,2,4")
     p.add_argument("--ppo_only", action="store_true", help="time only the PPO iteration (what --ranks runs)")
     p.add_argument("--distributed", action="store_true", help="one rank of a torchrun benchmark (set by --ranks)")
+    p.add_argument("--compare", default=None, metavar="NAME,NAME,...",
+                   help="time the PPO iteration of each lever on this device, e.g. default,amp,compile (presets: "
+                        f"{', '.join(LEVERS)}); the first is the baseline of the speed-ups")
+    p.add_argument("--lever", action="append", default=[], metavar="NAME=PATH=VALUE;PATH=VALUE",
+                   help="an ad-hoc lever for --compare, e.g. 'chunk32=train.model.scan.chunk=32' (repeatable)")
+    p.add_argument("--json", default=None, metavar="PATH", help="with --compare: also write the figures as JSON")
     args = p.parse_args()
     if args.ranks is not None:
         scaling(args)
+        return
+    if args.compare is not None or args.lever:
+        compare(args)
         return
     ranks = ranks_from_env(args.distributed)
     if ranks is not None:
@@ -202,6 +221,34 @@ def ppo_only(env_cfg, train_cfg, args, ranks) -> None:
                       "world_size": world, "iteration_s": round(it_s, 4),
                       "env_steps_per_s_per_rank": round(per_rank, 1),
                       "env_steps_per_s": round(per_rank * world, 1)}), flush=True)
+
+
+def compare(args) -> None:
+    """``--compare`` / ``--lever``: the PPO iteration of every lever, in one process on one device."""
+    if args.ranks is not None or args.distributed:
+        raise UserError("--compare runs in one process; drop --ranks / --distributed")
+    levers = parse_levers(args.compare, args.lever)
+    try:
+        device = resolve_device(args.device)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    args.device = device
+    args.num_envs = args.num_envs or (8 if device == "cpu" else 1024)
+    iterations = args.iterations or (1 if device == "cpu" else 4)
+    print(f"compare: {args.task}, {args.num_envs} envs, policy {args.policy}, {iterations} timed PPO "
+          f"iteration(s) per lever on {device}: {', '.join(lv.name for lv in levers)}", flush=True)
+    result = compare_levers(args, levers, build_configs, make_env, make_runner, iterations, device,
+                            log=lambda line: print(line, flush=True))
+    result.update(task=args.task, timed_iterations=iterations)
+    print(f"\n{args.task} | {result['num_envs']} envs | {result['device']} | policy {result['policy']} | "
+          f"{iterations} timed iteration(s) per lever, interleaved\n")
+    print(format_table(result))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    if result["failed"] or not result["levers"]:
+        raise TrainingError(f"lever(s) {', '.join(result['failed']) or 'none'} failed"
+                            + ("" if result["levers"] else "; nothing was timed"))
 
 
 def scaling(args) -> None:

@@ -1,0 +1,75 @@
+"""benchmark.py --compare: levers parsed from presets and --lever, timed side by side on the CPU."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+from conftest import assert_one_line_error, run_script
+
+from loco_warp.benchmarks import LEVERS, Lever, lever_configs, parse_levers
+from loco_warp.cli import UserError
+from loco_warp.runner import build_configs
+
+
+def test_presets_and_adhoc_levers_in_order():
+    levers = parse_levers("amp,default", ["short=train.ppo.num_learning_epochs=1; train.num_steps_per_env=4"])
+    assert [lv.name for lv in levers] == ["amp", "default", "short"]
+    assert levers[0].overrides == LEVERS["amp"]
+    assert levers[2].overrides == ("train.ppo.num_learning_epochs=1", "train.num_steps_per_env=4")
+    assert [lv.name for lv in parse_levers(None, ["x=train.mixed_precision=True"])] == ["default", "x"]
+
+
+@pytest.mark.parametrize("compare, adhoc, needle", [
+    ("default,warp_speed", [], "unknown lever warp_speed; presets: default, amp"),
+    ("default,default", [], "names a lever twice"),
+    ("default", ["nothing"], "--lever expects NAME=PATH=VALUE"),
+    ("default", ["amp=train.mixed_precision=True"], "defined twice"),
+    ("default", ["odd=model.d_model=64"], "under env, train, bench"),
+])
+def test_bad_levers_are_one_line_errors(compare, adhoc, needle):
+    with pytest.raises(UserError) as e:
+        parse_levers(compare, adhoc)
+    assert needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_lever_overrides_reach_the_configs():
+    args = argparse.Namespace(task="thin_obstacle", num_envs=4, device="cpu", set=["train.num_steps_per_env=6"])
+    env_cfg, train_cfg, bench = lever_configs(args, Lever("x", ("train.mixed_precision=True",
+                                                                  "bench.torch_compile_mode=default")), build_configs)
+    assert train_cfg.mixed_precision and train_cfg.num_steps_per_env == 6 and env_cfg.num_envs == 4
+    assert bench.torch_compile_mode == "default"
+    assert args.set == ["train.num_steps_per_env=6"]  # the command line's list is left as it was
+    assert Lever("f", LEVERS["fast_math"]).cuda_only() and Lever("a", LEVERS["amp"]).cuda_only() is None
+    with pytest.raises(UserError, match="lever 'bad': unknown config field 'train.no_such_field'"):
+        lever_configs(args, Lever("bad", ("train.no_such_field=1",)), build_configs)
+
+
+def test_unknown_lever_exits_with_the_presets():
+    r = run_script("benchmark.py", "--device", "cpu", "--compare", "default,warp_speed")
+    assert_one_line_error(r, "unknown lever warp_speed", ", ".join(LEVERS))
+
+
+def test_compare_times_every_lever_on_cpu(tmp_path):
+    out = tmp_path / "levers.json"
+    r = run_script("benchmark.py", "--device", "cpu", "--num_envs", "4", "--iterations", "1", "--policy",
+                   "proprio_mlp", "--set", "train.num_steps_per_env=4", "--compare", "default,fast_math",
+                   "--lever", "one_epoch=train.ppo.num_learning_epochs=1", "--json", str(out), timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads(out.read_text())
+    rows = {row["lever"]: row for row in result["levers"]}
+    assert list(rows) == ["default", "one_epoch"] and result["num_envs"] == 4
+    assert "needs CUDA" in result["skipped"]["fast_math"] and not result["failed"]
+    for row in rows.values():
+        assert row["iterations"] == 1 and min(row["iteration_s"], row["collection_s"], row["update_s"]) > 0
+        parts = row["collection_s"] + row["returns_s"] + row["update_s"] + row["other_s"]
+        assert parts == pytest.approx(row["iteration_s"], rel=1e-3, abs=1e-4)
+        assert row["env_steps_per_s"] == pytest.approx(4 * 4 / row["iteration_s"], rel=1e-2)
+    assert rows["default"]["speedup"] == 1.0
+    assert rows["one_epoch"]["speedup"] == pytest.approx(rows["default"]["iteration_s"]
+                                                         / rows["one_epoch"]["iteration_s"], rel=1e-2)
+    table = [ln for ln in r.stdout.splitlines() if ln.startswith("| ")]
+    assert table[0].startswith("| lever | iteration [s]") and [ln.split(" | ")[0] for ln in table[1:]] == \
+        ["| default", "| one_epoch"]
+    assert "skipped: fast_math (needs CUDA" in r.stdout
