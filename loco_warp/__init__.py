@@ -6,6 +6,8 @@ from .config import (
     DomainRandCfg,
     EnvCfg,
     EventTerm,
+    ObservationGroup,
+    ObservationTerm,
     ObstacleCfg,
     RewardTerm,
     SimCfg,
@@ -16,6 +18,7 @@ from .config import (
 from .registry import get_task, list_tasks, register_task
 
 __all__ = [
-    "CameraCfg", "CurriculumTerm", "DomainRandCfg", "EnvCfg", "EventTerm", "ObstacleCfg", "RewardTerm", "SimCfg",
-    "TerminationCfg", "TerminationTerm", "TerrainCfg", "get_task", "list_tasks", "register_task",
+    "CameraCfg", "CurriculumTerm", "DomainRandCfg", "EnvCfg", "EventTerm", "ObservationGroup", "ObservationTerm",
+    "ObstacleCfg", "RewardTerm", "SimCfg", "TerminationCfg", "TerminationTerm", "TerrainCfg", "get_task", "list_tasks",
+    "register_task",
 ]

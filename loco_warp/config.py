@@ -221,6 +221,55 @@ class CurriculumTerm:
 
 
 @dataclass(kw_only=True)
+class ObservationTerm:
+    """One named observation term: ``func(env, **params)`` per env and control step, then, in this order, its
+    non-finite values replaced, its noise, clip and scale (mjlab's ``ObservationTermCfg``). The terms of a group
+    are concatenated along the last axis into the group's frame (:class:`ObservationGroup`)."""
+
+    func: Callable[..., Any]
+    """``func(env, **params) -> [N, D]`` float tensor (an image term: ``[N, H, W]``), batched over envs, no host
+    synchronisation; it may return a view of the env's state (the env copies it)."""
+    params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``func``."""
+    noise: Callable[..., Any] | None = None
+    """``noise(env, x, **noise_params) -> [N, ...]``, a new tensor of ``x``'s shape: the term's sensor noise,
+    drawn from the env's generator (``loco_warp.observations.uniform_noise``, ``salt_noise``); None: none."""
+    noise_params: dict[str, Any] = field(default_factory=dict)
+    """Extra keyword arguments of ``noise``."""
+    clip: tuple[float, float] | None = None
+    """``(lo, hi)``: the noisy value is clamped to this range (in the term's units); None: not clamped."""
+    scale: float | None = None
+    """Factor applied last (after the clip); None: 1, no multiplication."""
+    nan_to_zero: bool = True
+    """Non-finite values (NaN, +-Inf) of ``func``'s output read 0; False for a term that returns finite values
+    itself (the depth image reads max range where a ray hit nothing or the reading is invalid)."""
+    latency: bool = True
+    """The term is sensed: the sensor latency of its group delays it (:attr:`ObservationGroup.latency`); False for
+    what the policy knows without a sensor, e.g. its own last action."""
+
+
+@dataclass(kw_only=True)
+class ObservationGroup:
+    """One observation group, one key of the env's observation ``TensorDict`` (``proprio``, ``depth``; rsl-rl's
+    ``obs_groups`` name the keys the actor and the critic read). Per control step its terms, in order, are
+    concatenated along the last axis into one frame; the group is the last ``history_length`` frames, newest
+    first, each term read ``env.delay`` control steps late where latency applies. In the first observation of an
+    episode every frame of the history is that observation's frame (mjlab's ``ObservationGroupCfg``)."""
+
+    terms: dict[str, ObservationTerm]
+    """The group's terms by name, in concatenation order."""
+    history_length: int = 1
+    """Frames in the group (1: the current one only)."""
+    flatten_history: bool = True
+    """True: ``[N, history_length * D]``, the frames one after the other, newest first (``proprio``); False:
+    ``[N, history_length, ...]``, the frames along a new axis 1 (``depth [N, 4, 64, 64]``)."""
+    latency: bool = True
+    """The env's per-env sensor latency (``env.delay [N]`` whole control steps, drawn at reset from
+    ``DomainRandCfg.latency``) delays the group's terms with ``ObservationTerm.latency``; False: the group is read
+    without delay (e.g. privileged observations of a critic)."""
+
+
+@dataclass(kw_only=True)
 class TerminationCfg:
     """Episode ends: the default termination terms (``loco_warp.mdp.default_terminations``: ``fall`` and ``stuck``
     terminate, ``time_out`` truncates) take the thresholds below; ``terms`` adds, replaces or removes terms."""
@@ -325,9 +374,17 @@ class EnvCfg:
     steps_per_iteration: int = 24
     """Control steps per learning iteration (set by the runner; drives the curricula)."""
     proprio: str = "base"
-    """Proprioceptive set, 31 values per frame x 3 frames (``loco_warp.env.PROPRIO_LAYOUTS``): "base" (base
-    quaternion, base angular velocity, joint angles, last action) or "paper" (the LocoMamba paper's 93-D from the
-    reference code's sensors: roll, pitch, their rates, joint angles, last action, base displacement; no yaw)."""
+    """Proprioceptive set, the terms of the default ``proprio`` group, 31 values per frame x 3 frames
+    (``loco_warp.observations.PROPRIO_SETS``, layouts ``PROPRIO_LAYOUTS``): "base" (base quaternion, base angular
+    velocity, joint angles, last action) or "paper" (the LocoMamba paper's 93-D from the reference code's sensors:
+    roll, pitch, their rates, joint angles, last action, base displacement; no yaw)."""
+    observations: dict[str, ObservationGroup | None] = field(default_factory=dict)
+    """The task's observation groups, applied to the defaults (``loco_warp.observations.default_observations``:
+    ``proprio`` of the set ``proprio``, then ``depth`` from ``camera``): a new name is added after them, a known
+    one replaced in its place, None removes it."""
+    observation_terms: dict[str, dict[str, ObservationTerm | None]] = field(default_factory=dict)
+    """Per group name, the task's terms, applied after ``observations``: a new name is appended to the group's
+    terms, a known one replaced in its place, None removes it (an unknown group is an error)."""
     spawn_xy_range: float = 0.0
     """The robot spawns at the env origin shifted by U(-r, r) in x and in y [m] (the reference code's 1 m);
     distances are measured from the spawn point, obstacle layouts from the origin."""

@@ -1,24 +1,15 @@
 """``LocoEnv``: the LocoMamba MDP over ``num_envs`` Newton worlds, implementing rsl-rl's ``VecEnv``.
 
-Observation groups (TensorDict, batch ``[N]``):
-
-* ``proprio`` ``[N, 93]`` float32 -- the last 3 control steps, newest first, 31 values each, in one of two sets
-  (``EnvCfg.proprio``, :data:`PROPRIO_LAYOUTS`)::
-
-      "base":  [ quat_xyzw(4) | base_ang_vel_base_frame(3) rad/s | joint_pos - default(12) rad | action(12) ] x 3
-      "paper": [ roll, pitch rad | roll rate, pitch rate rad/s | joint_pos - default(12) rad | action(12)
-                 | base displacement since the last control step / control period, heading frame(3) m/s ] x 3
-
-  "paper" is the LocoMamba paper's 93-D from the reference code's sensors (IMU, motor angles, last action,
-  displacement): nothing in it depends on the base's yaw.
-
-* ``depth`` ``[N, 4, 64, 64]`` float32 in [0, 1] -- forward depth / max range of the 4 most recent frames,
-  newest first; no hit and salt-noise pixels read 1.
+Observations (TensorDict, batch ``[N]``) are named terms in groups (:mod:`loco_warp.observations`, which
+documents them; ``EnvCfg.observations`` / ``observation_terms``). The defaults: ``proprio [N, 93]``, the last 3
+control steps, newest first, of one of two 31-value sets (``EnvCfg.proprio``: "base" with the base quaternion,
+"paper" the LocoMamba paper's yaw-free 93-D), and ``depth [N, 4, 64, 64]`` in [0, 1], the 4 most recent depth
+frames / max range with salt noise.
 
 Actions ``[N, 12]`` in [-1, 1] (the policy squashes with tanh; anything else is clipped) are joint-position
 offsets: ``target = default_pose + action_scale * action``, tracked by the PD drives of SolverMuJoCo.
-Sensor latency (domain randomization) delays the sensed part of ``proprio`` and ``depth`` by a per-env
-whole number of control steps; the action part is never delayed.
+Sensor latency (domain randomization) delays the sensed terms of ``proprio`` and ``depth`` by a per-env
+whole number of control steps (``env.delay``); the action term is never delayed.
 
 Episode ends are named termination terms (``EnvCfg.terminations``, :func:`loco_warp.mdp.termination_terms`),
 resets and intervals run named events (``EnvCfg.events``, :func:`loco_warp.mdp.event_terms`), rewards are named
@@ -42,23 +33,11 @@ from tensordict import TensorDict
 from . import mdp
 from .config import EnvCfg
 from .faults import FaultInjector
-from .math_utils import quat_rotate, quat_rotate_inverse, roll_pitch_yaw, rotate_yaw_inverse, yaw_quat
+from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
+from .observations import ObservationManager, observation_groups
 from .robot import RobotCfg
 from .sim import SOLVER_LIMIT_BITS, Simulation
 
-PROPRIO_FRAME = 31
-"""Values per proprioceptive frame: quat 4 + angular velocity 3 + joint positions 12 + action 12."""
-PROPRIO_HISTORY = 3
-"""Frames in the proprioceptive observation (93 = 3 x 31)."""
-PROPRIO_LAYOUTS = {
-    "base": {"quat": slice(0, 4), "ang_vel": slice(4, 7), "joint_pos": slice(7, 19), "action": slice(19, 31)},
-    "paper": {"roll_pitch": slice(0, 2), "roll_pitch_rate": slice(2, 4), "joint_pos": slice(4, 16),
-              "action": slice(16, 28), "displacement": slice(28, 31)},
-}
-"""Slices of one 31-value frame per proprioceptive set (``EnvCfg.proprio``); frame ``i`` (0 = newest) starts at
-``31 * i``."""
-PROPRIO_LAYOUT = PROPRIO_LAYOUTS["base"]
-"""The "base" set's slices."""
 MET_OBSTACLE_MARGIN = 0.3
 """An episode met an obstacle when its progress came this close to the nearest obstacle's front face [m]."""
 
@@ -83,8 +62,8 @@ class LocoEnv(VecEnv):
             raise ValueError(f"num_envs must be a positive integer, got {cfg.num_envs!r}")
         self.cfg = cfg
         self.robot = robot
-        if cfg.proprio not in PROPRIO_LAYOUTS:
-            raise ValueError(f"unknown proprio set '{cfg.proprio}'; available: {', '.join(PROPRIO_LAYOUTS)}")
+        self.observation_groups = observation_groups(cfg)
+        """Resolved observation groups: the defaults with the task's ``observations`` and ``observation_terms``."""
         self.reward_terms = mdp.reward_terms(cfg.reward_preset, cfg.rewards, cfg.reward_weights)
         """Resolved reward terms: the preset's plus the task's."""
         self.termination_terms = mdp.termination_terms(cfg.terminations)
@@ -115,13 +94,11 @@ class LocoEnv(VecEnv):
         self.shapes_changed = False  # an event changed shapes and the solver was not notified yet
         self.actions = torch.zeros(n, self.num_actions, device=dev)
 
-        cc = cfg.camera
         dr = cfg.domain_rand
         self.max_delay = int(math.ceil(dr.latency[1] / self.control_dt - 1e-6)) if dr.enabled else 0
+        """Largest sensor latency [control steps]."""
         self.delay = torch.zeros(n, dtype=torch.long, device=dev)
-        self.sensor_hist = torch.zeros(n, PROPRIO_HISTORY + self.max_delay, 19, device=dev)
-        self.action_hist = torch.zeros(n, PROPRIO_HISTORY, self.num_actions, device=dev)
-        self.depth_hist = torch.ones(n, cc.stack + self.max_delay, cc.height, cc.width, device=dev)
+        """Per-env sensor latency ``[N]`` [control steps], drawn at reset (``DomainRandCfg.latency``)."""
 
         # Per-env episode bookkeeping.
         self.origin = torch.zeros(n, 3, device=dev)  # course origin: obstacle layouts, terrain tile [m]
@@ -172,6 +149,7 @@ class LocoEnv(VecEnv):
         self._all_envs = torch.ones(n, dtype=torch.bool, device=dev)
         self.extras: dict = {"log": {}}
         self.faults = FaultInjector(cfg.faults, n, dev, self.gen)  # off unless env.faults.* is set
+        self.observation_manager = ObservationManager(self, self.observation_groups)
         self.restart_all_episodes()
 
     def restart_all_episodes(self) -> None:
@@ -457,8 +435,7 @@ class LocoEnv(VecEnv):
         self.solver_limit_steps = torch.where(mask, zero, self.solver_limit_steps)
         self.contact_steps = torch.where(mask, torch.zeros_like(self.contact_steps), self.contact_steps)
         self.actions = torch.where(m, torch.zeros_like(self.actions), self.actions)
-        self.action_hist = torch.where(m[:, :, None], torch.zeros_like(self.action_hist), self.action_hist)
-        self._reset_mask_pending = mask
+        self.observation_manager.reset(mask)
 
     def uniform(self, lo_hi: tuple[float, float], *shape: int) -> torch.Tensor:
         """Uniform samples in ``[lo, hi)`` of the given shape from the env's generator."""
@@ -467,59 +444,8 @@ class LocoEnv(VecEnv):
 
     # ------------------------------------------------------------------------------------------
     def _compute_observations(self) -> TensorDict:
-        n, dev = self.num_envs, self.device
-        cc = self.cfg.camera
-        reset = self._reset_mask_pending
-        self._reset_mask_pending = torch.zeros(n, dtype=torch.bool, device=dev)
-
-        sensed = torch.nan_to_num(self._sensed(reset), 0.0, 0.0, 0.0)  # [N, 19], the part latency delays
-        hist = torch.cat([sensed[:, None], self.sensor_hist[:, :-1]], dim=1)
-        self.sensor_hist = torch.where(reset[:, None, None], sensed[:, None].expand_as(hist), hist)
-        self.action_hist = torch.cat([self.actions[:, None], self.action_hist[:, :-1]], dim=1)
-
-        depth = self.sim.render_depth() if cc.enabled else self.sim.depth
-        depth = self.faults.poison_depth(depth)
-        # Invalid pixels (NaN, +-Inf) read max range, like no-hit pixels; frames holding any are counted (a frame's
-        # sum is non-finite iff it holds one: depths are bounded; one reduction, cheaper than isfinite per pixel).
-        self.depth_faults_total += (~torch.isfinite(depth.sum(dim=(1, 2)))).sum()
-        # A new tensor (never the sensor buffer itself), so the in-place salt noise below is safe.
-        frame = torch.nan_to_num(depth, cc.max_range, cc.max_range, cc.max_range).clamp(0.0, cc.max_range)
-        frame = frame / cc.max_range
-        # Salt noise: per frame K ~ U{salt_min..salt_max} random pixels read max range.
-        hw = cc.height * cc.width
-        k = torch.randint(cc.salt_min, cc.salt_max + 1, (n, 1), device=dev, generator=self.gen)
-        pix = torch.randint(0, hw, (n, cc.salt_max), device=dev, generator=self.gen)
-        hit = (torch.arange(cc.salt_max, device=dev)[None] < k).float()
-        flat = frame.view(n, hw)
-        # amax, not a plain scatter: pixel indices may repeat, and a plain scatter_ picks the winner of duplicate
-        # writes in no fixed order on CUDA.
-        flat.scatter_reduce_(1, pix, hit, reduce="amax")
-        dh = torch.cat([frame[:, None], self.depth_hist[:, :-1]], dim=1)
-        self.depth_hist = torch.where(reset[:, None, None, None], frame[:, None].expand_as(dh), dh)
-
-        ar = torch.arange(n, device=dev)[:, None]
-        sens = self.sensor_hist[ar, self.delay[:, None] + torch.arange(PROPRIO_HISTORY, device=dev)[None]]
-        if self.cfg.proprio == "paper":  # [imu 4 | joints 12 | action 12 | displacement 3]
-            frames = torch.cat([sens[..., :16], self.action_hist, sens[..., 16:]], dim=-1)
-        else:  # [quat 4 | angular velocity 3 | joints 12 | action 12]
-            frames = torch.cat([sens, self.action_hist], dim=-1)
-        proprio = frames.reshape(n, PROPRIO_HISTORY * PROPRIO_FRAME)
-        depth_obs = self.depth_hist[ar, self.delay[:, None] + torch.arange(cc.stack, device=dev)[None]]
-        return TensorDict({"proprio": proprio, "depth": depth_obs}, batch_size=[n], device=dev)
-
-    def _sensed(self, reset: torch.Tensor) -> torch.Tensor:
-        """The sensed (latency-delayed) 19 values of the proprioceptive set at this step, ``[N, 19]``; for "paper"
-        also moves :attr:`prev_base_pos` on (the envs in ``reset [N]`` see a zero displacement)."""
-        joints = self.joint_pos - self.default_joint_pos
-        if self.cfg.proprio == "base":
-            return torch.cat([self.base_quat, self.base_ang_vel, joints], dim=-1)
-        pos = self.base_pos
-        prev = torch.where(reset[:, None], pos, self.prev_base_pos)
-        self.prev_base_pos = pos.clone()
-        roll, pitch, yaw = roll_pitch_yaw(torch.nan_to_num(self.base_quat))
-        rates = self.base_ang_vel[:, :2]  # roll and pitch rates: base-frame x and y angular velocity [rad/s]
-        velocity = rotate_yaw_inverse(yaw, pos - prev) / self.control_dt  # [m/s], heading frame
-        return torch.cat([roll[:, None], pitch[:, None], rates, joints, velocity], dim=-1)
+        """The observation groups of this control step (:class:`~loco_warp.observations.ObservationManager`)."""
+        return self.observation_manager.compute()
 
     def close(self) -> None:
         pass

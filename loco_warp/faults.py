@@ -2,10 +2,11 @@
 solver's overflow flag of random envs, to test that the env's NaN/overflow handling holds under load.
 
 :class:`FaultInjector` is owned by :class:`loco_warp.env.LocoEnv`; ``step`` calls :meth:`FaultInjector.inject_state`
-right after the physics step (before the termination checks see the state) and ``_compute_observations`` calls
-:meth:`FaultInjector.poison_depth` on the freshly rendered image. Everything is masked torch ops over all envs:
-no Python loop over envs and no host synchronisation; with every fault off both calls return at once and draw
-no random numbers, so the env's random stream is the same as without this module.
+right after the physics step (before the termination checks see the state) and the depth observation term
+(:func:`loco_warp.observations.depth_image`) calls :meth:`FaultInjector.poison_depth` on the freshly rendered
+image. Everything is masked torch ops over all envs: no Python loop over envs and no host synchronisation; with
+every fault off both calls return at once and draw no random numbers, so the env's random stream is the same as
+without this module.
 """
 
 from __future__ import annotations

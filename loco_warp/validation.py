@@ -86,9 +86,9 @@ def _reward_presets():
 
 
 def _proprio_sets():
-    from . import env
+    from . import observations
 
-    return getattr(env, "PROPRIO_LAYOUTS", None)
+    return getattr(observations, "PROPRIO_SETS", None)
 
 
 def _fault_kinds():
