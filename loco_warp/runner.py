@@ -226,6 +226,7 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from
         "task": env_cfg.task,
         "policy": train_cfg.policy,
         "obs_shapes": {k: list(v.shape[1:]) for k, v in obs.items()},
+        "obs_terms": env.observation_manager.term_names(),
         "num_actions": env.num_actions,
         "env": to_dict(env_cfg),
         "train": to_dict(train_cfg),
@@ -255,15 +256,19 @@ def load_into_runner(runner, path: str, ckpt: dict, load_optimizer: bool) -> dic
 
 
 def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
-    """Zero-shot evaluation needs the observation spaces of the training task, and its proprioceptive set: the
-    "base" and "paper" sets have the same shape and different meanings (a run saved before ``env.proprio``
-    existed used "base")."""
+    """Zero-shot evaluation needs the observation spaces of the training task, its proprioceptive set (the
+    "base" and "paper" sets have the same shape and different meanings; a run saved before ``env.proprio``
+    existed used "base") and, where the run saved them, the same observation terms per group."""
     if not run_cfg:
         return
     trained = (run_cfg.get("env") or {}).get("proprio", "base")
     if trained != env.cfg.proprio:
         raise UserError(f"checkpoint '{path}' was trained with the '{trained}' proprioceptive set; task "
                         f"'{env.cfg.task}' gives '{env.cfg.proprio}' (--set env.proprio={trained} to evaluate anyway)")
+    terms = env.observation_manager.term_names()
+    if "obs_terms" in run_cfg and run_cfg["obs_terms"] != terms:
+        raise UserError(f"checkpoint '{path}' was trained with the observation terms {run_cfg['obs_terms']}; task "
+                        f"'{env.cfg.task}' gives {terms}")
     if "obs_shapes" not in run_cfg:
         return
     obs = env.get_observations()

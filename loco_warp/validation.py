@@ -27,7 +27,17 @@ from dataclasses import dataclass
 from typing import Any
 
 from .cli import UserError
-from .config import CameraCfg, DomainRandCfg, EnvCfg, FaultCfg, ObstacleCfg, SimCfg, TerminationCfg, TerrainCfg
+from .config import (
+    CameraCfg,
+    DomainRandCfg,
+    EnvCfg,
+    FaultCfg,
+    ObservationGroup,
+    ObstacleCfg,
+    SimCfg,
+    TerminationCfg,
+    TerrainCfg,
+)
 from .train_cfg import LOGGERS, SCAN_IMPLS, ExperimentalScanCfg, ModelCfg, PPOCfg, ScanCfg, TrainCfg
 
 
@@ -137,6 +147,7 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
                  "cell_size": POSITIVE, "max_height": NON_NEGATIVE, "seed": NON_NEGATIVE, "init_max_row": NON_NEGATIVE},
     TerminationCfg: {"max_tilt": POSITIVE, "trunk_contact_force": NON_NEGATIVE, "stuck_steps": AT_LEAST_ONE,
                      "stuck_distance": NON_NEGATIVE, "collision_force": NON_NEGATIVE},
+    ObservationGroup: {"history_length": AT_LEAST_ONE},
     FaultCfg: {"state_fraction": UNIT, "depth_fraction": UNIT, "overflow_fraction": UNIT,
                "overflow_envs": NON_NEGATIVE, "kind": OneOf(_fault_kinds), "huge_value": POSITIVE,
                "depth_pixels": AT_LEAST_ONE},

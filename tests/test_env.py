@@ -8,7 +8,7 @@ from conftest import make_env
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from loco_warp.env import PROPRIO_FRAME, PROPRIO_LAYOUT
+from loco_warp.observations import PROPRIO_FRAME, PROPRIO_LAYOUT
 
 
 def test_observation_shapes_and_93d_layout(env):

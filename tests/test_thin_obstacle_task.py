@@ -169,6 +169,14 @@ def test_dart_throwing_keeps_the_spacing_even_where_points_do_not_fit():
         assert d[pair].min() >= 1.0
 
 
+def sensed(env) -> torch.Tensor:
+    """The sensed (latency-delayed) terms of the ``proprio`` group at the current state, concatenated ``[N, 19]``,
+    for envs that did not just restart (the displacement is measured from ``env.prev_base_pos``)."""
+    env.observation_manager.restarted = torch.zeros(env.num_envs, dtype=torch.bool)
+    terms = env.observation_groups["proprio"].terms.values()
+    return torch.cat([t.func(env, **t.params) for t in terms if t.latency], dim=-1)
+
+
 def test_paper_proprioception_is_yaw_invariant(env):
     """The same state turned about world z, and moved with its heading, reads the same 93 values."""
     from loco_warp.math_utils import quat_rotate
@@ -182,7 +190,7 @@ def test_paper_proprioception_is_yaw_invariant(env):
     q0, qd0 = sim.joint_q.clone(), sim.joint_qd.clone()
     prev0 = q0[:, 0:3] - torch.tensor([0.03, -0.01, 0.002])  # where the base was one step ago
     env.prev_base_pos = prev0.clone()
-    reference = env._sensed(torch.zeros(4, dtype=torch.bool))
+    reference = sensed(env)
     yaw = torch.tensor([0.7, -2.0, 3.0, 1.2])
     rot = torch.stack([torch.zeros(4), torch.zeros(4), torch.sin(yaw / 2), torch.cos(yaw / 2)], dim=-1)
 
@@ -200,7 +208,7 @@ def test_paper_proprioception_is_yaw_invariant(env):
     qd[:, 0:3], qd[:, 3:6] = turn(qd0[:, 0:3]), turn(qd0[:, 3:6])
     sim.joint_q[:], sim.joint_qd[:] = q, qd
     env.prev_base_pos = turn(prev0)
-    turned = env._sensed(torch.zeros(4, dtype=torch.bool))
+    turned = sensed(env)
     sim.joint_q[:], sim.joint_qd[:] = q0, qd0
     assert torch.allclose(turned, reference, atol=1e-4), (turned - reference).abs().max()
     assert reference[:, 16:19].abs().sum() > 0, "the displacement part moved"

@@ -39,8 +39,8 @@ def digest(t: torch.Tensor) -> str:
     return hashlib.sha256(t.detach().cpu().contiguous().numpy().tobytes()).hexdigest()
 
 
-def rollout(task: str) -> dict[str, np.ndarray]:
-    """Run the seeded rollout of ``task``; the arrays saved for it (see the module docstring)."""
+def rollout(task: str):
+    """Run the seeded rollout of ``task``; ``(arrays saved for it (see the module docstring), the env)``."""
     sys.path.insert(0, ROOT)
     import robots
     from loco_warp.env import LocoEnv
@@ -67,12 +67,13 @@ def rollout(task: str) -> dict[str, np.ndarray]:
         delays.append(env.delay.clone())
         if step in DEPTH_STEPS:
             depth.append(obs["depth"][:DEPTH_ENVS].clone())
-    return {"proprio": torch.stack(proprio).numpy(), "depth": torch.stack(depth).numpy(),
-            "depth_sha256": np.array(digests), "delay": torch.stack(delays).numpy()}
+    arrays = {"proprio": torch.stack(proprio).numpy(), "depth": torch.stack(depth).numpy(),
+              "depth_sha256": np.array(digests), "delay": torch.stack(delays).numpy()}
+    return arrays, env
 
 
 def main() -> None:
-    arrays = {f"{task}/{k}": v for task in TASKS for k, v in rollout(task).items()}
+    arrays = {f"{task}/{k}": v for task in TASKS for k, v in rollout(task)[0].items()}
     os.makedirs(os.path.dirname(PATH), exist_ok=True)
     np.savez_compressed(PATH, **arrays)
     print(f"wrote {PATH} ({os.path.getsize(PATH) / 1024:.0f} KiB)")
