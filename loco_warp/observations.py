@@ -256,17 +256,19 @@ class ObservationManager:
         if len({f.shape[:-1] for f in frames}) > 1:
             shapes = ", ".join(f"{t} {tuple(f.shape[2:])}" for t, f in zip(group.terms, frames, strict=True))
             raise ValueError(f"observation group '{name}': its terms do not concatenate along the last axis ({shapes})")
-        obs = torch.cat(frames, dim=-1)  # [N, history, ...], a new tensor (never a view of the env's state)
+        # [N, history, ...], never a view of the env's state (_history returns none); one term: no copy.
+        obs = frames[0] if len(frames) == 1 else torch.cat(frames, dim=-1)
         return obs.reshape(n, -1) if group.flatten_history else obs
 
     def _history(self, group: str, term: str, x: torch.Tensor, length: int, delayed: bool) -> torch.Tensor:
         """``[N, length, ...]``: the term's last ``length`` values, newest first, ``env.delay`` steps late if
-        ``delayed``; moves the term's buffer on by ``x`` (``[N, ...]``)."""
+        ``delayed``; moves the term's buffer on by ``x`` (``[N, ...]``). Never a view of ``x`` (which may be one of
+        the env's state); the buffers are replaced, never written in place, so views of them stay valid."""
         env = self.env
         self._shapes[(group, term)] = x.shape
         extra = env.max_delay if delayed else 0
         if length + extra == 1:
-            return x[:, None]
+            return x[:, None].clone()
         key = (group, term)
         buf = self._buffers.get(key)
         if buf is None:  # the first observation: every env restarts, so the zeros are overwritten
