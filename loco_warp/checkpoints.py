@@ -1,4 +1,6 @@
-"""Checkpoint files that survive crashes and never run code: atomic writes, keep-last-K, weights-only loading.
+"""Checkpoint files that survive crashes and never run code: atomic writes, keep-last-K, weights-only loading,
+and finding the checkpoint a command names (a file, a run folder, Isaac Lab's ``--load_run``) with the run config
+saved beside it.
 
 A checkpoint ``model_<it>.pt`` is the dict of rsl-rl's ``PPO.save()`` plus ``iter`` and ``infos``; loco_warp stores
 the env's curriculum state in ``infos["curriculum"]`` (ints and tensors only, so ``torch.load(weights_only=True)``
@@ -10,11 +12,14 @@ from __future__ import annotations
 import contextlib
 import glob
 import io
+import json
 import os
 import pickle
 import re
 import sys
 import time
+
+from .errors import UserError
 
 CHECKPOINT_PATTERN = "model_*.pt"
 SLOW_SAVE_ENV = "LOCO_WARP_TEST_SLOW_SAVE"
@@ -150,6 +155,134 @@ def newest_loadable(paths: list[str]) -> tuple[str, dict] | None:
     return None
 
 
+def load_checkpoint(path: str) -> dict:
+    """:func:`read_checkpoint` for a command: a file that cannot be used is a one-line :class:`UserError`."""
+    try:
+        return read_checkpoint(path)
+    except CheckpointError as e:
+        raise UserError(str(e)) from None
+
+
+def check_state_dict(path: str, name: str, saved: dict, model) -> None:
+    """Raise a :class:`UserError` naming the first mismatching parameters between ``saved`` (the ``name``
+    state dict of checkpoint ``path``) and ``model``."""
+    own = model.state_dict()
+    missing = [k for k in own if k not in saved]
+    extra = [k for k in saved if k not in own]
+    shape = [f"{k}: {tuple(getattr(saved[k], 'shape', ()))} vs {tuple(v.shape)}" for k, v in own.items()
+             if k in saved and tuple(getattr(saved[k], "shape", (-1,))) != tuple(v.shape)]
+    if missing or extra or shape:
+        what = []
+        if missing:
+            what.append(f"missing {', '.join(missing[:3])}{'...' if len(missing) > 3 else ''}")
+        if extra:
+            what.append(f"unexpected {', '.join(extra[:3])}{'...' if len(extra) > 3 else ''}")
+        if shape:
+            what.append(f"shape {'; '.join(shape[:2])}")
+        raise UserError(f"checkpoint '{path}' is incompatible with this {name} ({' | '.join(what)})")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The checkpoint a command names
+def resolve_checkpoint(path: str) -> str:
+    """A checkpoint file, or the newest checkpoint inside a run folder."""
+    if os.path.isdir(path):
+        ckpts = glob.glob(os.path.join(path, CHECKPOINT_PATTERN))
+        if not ckpts:
+            raise UserError(f"no model_*.pt checkpoint in '{path}'")
+        return max(ckpts, key=checkpoint_iteration)
+    if not os.path.isfile(path):
+        raise UserError(f"checkpoint '{path}' does not exist")
+    return path
+
+
+def find_checkpoint(checkpoint: str | None, log_root: str, task: str) -> tuple[str, dict]:
+    """(path, checkpoint dict) of ``--checkpoint`` (a file, or the newest checkpoint of a run folder that loads)
+    or, without it, of the newest loadable checkpoint of the newest run of ``task`` under ``log_root``.
+    Truncated/corrupt checkpoints inside a folder are skipped with a one-line warning on stderr; a file named
+    explicitly, or one holding pickled objects, is an error."""
+    if checkpoint and not os.path.isdir(checkpoint):
+        return resolve_checkpoint(checkpoint), load_checkpoint(checkpoint)
+    if checkpoint:
+        runs, where = [checkpoint], f"'{checkpoint}'"
+    else:
+        runs = sorted((d for d in glob.glob(os.path.join(log_root, task, "*")) if os.path.isdir(d)), reverse=True)
+        where = os.path.join(log_root, task)
+    seen = 0
+    for run in runs:
+        paths = list_checkpoints(run)
+        seen += len(paths)
+        try:
+            found = newest_loadable(paths)
+        except CheckpointError as e:
+            raise UserError(str(e)) from None
+        if found is not None:
+            return found
+    if seen:
+        raise UserError(f"no loadable checkpoint under {where}: all {seen} model_*.pt files are corrupt or truncated")
+    if checkpoint:
+        raise UserError(f"no model_*.pt checkpoint in '{checkpoint}'")
+    raise UserError(f"no checkpoint found under {where}; train first or pass --checkpoint")
+
+
+def run_checkpoint(load_run: str | None, checkpoint: str | None, log_root: str, task: str) -> str | None:
+    """Isaac Lab's ``--load_run RUN [--checkpoint NAME]`` as the ``--checkpoint`` path :func:`find_checkpoint`
+    takes; without ``load_run``, ``checkpoint`` unchanged (today's file-or-folder path, or None).
+
+    RUN names a run folder under ``<log_root>/<task>/``: that folder if it exists, else, as Isaac Lab reads it,
+    a regular expression matched at the start of the folder names, the last of the matches in sorted order (the
+    newest, the names starting with their timestamp). NAME is a checkpoint file name in that run: the file if it
+    exists, else a regular expression matched at the start of the run's ``*.pt`` names, the highest iteration
+    of the matches. Without NAME the run folder itself (its newest loadable checkpoint). A RUN or NAME that is a
+    path, or that matches nothing, is a :class:`UserError`."""
+    if load_run is None:
+        return checkpoint
+    root = os.path.join(log_root, task)
+    if not load_run or "/" in load_run or os.sep in load_run or load_run in (".", ".."):
+        raise UserError(f"--load_run '{load_run}' must be the name of a run folder under {root}, not a path "
+                        f"(pass a path with --checkpoint instead)")
+    run = os.path.join(root, load_run)
+    if not os.path.isdir(run):
+        runs = sorted(d for d in (os.listdir(root) if os.path.isdir(root) else [])
+                      if os.path.isdir(os.path.join(root, d)) and _matches(load_run, d))
+        if not runs:
+            raise UserError(f"--load_run '{load_run}': no run folder of that name under {root}")
+        run = os.path.join(root, runs[-1])
+    if checkpoint is None:
+        return run
+    if "/" in checkpoint or os.sep in checkpoint:
+        raise UserError(f"with --load_run, --checkpoint is a checkpoint file name in the run folder (such as "
+                        f"model_10.pt), got the path '{checkpoint}'")
+    path = os.path.join(run, checkpoint)
+    if os.path.isfile(path):
+        return path
+    names = [f for f in os.listdir(run) if f.endswith(".pt") and os.path.isfile(os.path.join(run, f))]
+    found = [f for f in names if _matches(checkpoint, f)]
+    if not found:
+        held = ", ".join(sorted(names, key=lambda f: -checkpoint_iteration(f))[:5]) or "no .pt files"
+        raise UserError(f"--checkpoint '{checkpoint}': no such checkpoint in run folder {run} (it holds {held})")
+    return os.path.join(run, max(found, key=checkpoint_iteration))
+
+
+def _matches(pattern: str, name: str) -> bool:
+    """``re.match(pattern, name)``; a pattern that is no regular expression matches nothing."""
+    try:
+        return re.match(pattern, name) is not None
+    except re.error:
+        return False
+
+
+def run_config_of(checkpoint: str) -> dict | None:
+    """The ``config.json`` saved beside a checkpoint, if any."""
+    cfg_path = os.path.join(os.path.dirname(os.path.abspath(checkpoint)), "config.json")
+    if os.path.isfile(cfg_path):
+        with open(cfg_path) as f:
+            return json.load(f)
+    return None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The env's curriculum in a checkpoint
 def curriculum_state(env) -> dict:
     """The env's curriculum in weights-only-loadable form: the global step counter (drives the obstacle-density
     ramp through ``env.learning_iteration``), the env steps per learning iteration it is counted in, and each

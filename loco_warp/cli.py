@@ -1,6 +1,8 @@
-"""Shared command-line plumbing of the scripts: flags, config overrides, run folders, checkpoints, errors.
+"""Shared command-line plumbing of the scripts: flags, Warp's console, config overrides, run folders and output
+files that are never overwritten.
 
-Every user error raises :class:`UserError`; :func:`run_main` prints it as one line and exits with code 2.
+Every user error raises :class:`~loco_warp.errors.UserError`; :func:`run_main` prints it as one line and exits
+with code 2 (3 for a :class:`~loco_warp.errors.TrainingError`).
 """
 
 from __future__ import annotations
@@ -14,17 +16,10 @@ import os
 import re
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
-
-class UserError(Exception):
-    """Bad input from the user: printed as one line, exit code 2."""
-
-
-class TrainingError(Exception):
-    """Training had to stop (non-finite policy, out of GPU memory): printed as one line, exit code 3. The
-    checkpoints written so far are left as they were."""
+from .errors import TrainingError, UserError
 
 
 def run_main(main: Callable[[], Any]) -> None:
@@ -64,7 +59,10 @@ def non_negative_int(text: str) -> int:
     return _int_at_least(text, 0, "non-negative")
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
+    """argparse's parser with one-line errors (exit code 2), which configures Warp's console from
+    ``--verbose`` as soon as the flags are parsed."""
+
     def error(self, message):  # one line, exit 2 (argparse's default prints usage first)
         print(f"error: {message}", file=sys.stderr)
         sys.exit(2)
@@ -76,9 +74,14 @@ class _Parser(argparse.ArgumentParser):
         return ns, rest
 
 
-def make_parser(description: str) -> argparse.ArgumentParser:
-    p = _Parser(description=description)
-    p.add_argument("--task", default="thin_obstacle", help="registered task name")
+def make_parser(description: str, several_tasks: str | None = None) -> argparse.ArgumentParser:
+    """The flags every env-building script shares. With ``several_tasks`` (its help text) ``--task`` takes one
+    or more names and defaults to None (the script picks)."""
+    p = Parser(description=description)
+    if several_tasks:
+        p.add_argument("--task", nargs="+", default=None, help=several_tasks)
+    else:
+        p.add_argument("--task", default="thin_obstacle", help="registered task name")
     p.add_argument("--num_envs", type=positive_int, default=None, help="number of parallel envs")
     p.add_argument("--seed", type=int, default=None, help="random seed")
     p.add_argument("--device", default=None, help="cuda, cuda:N or cpu (default: cuda if available)")
@@ -238,135 +241,28 @@ def new_run_dir(log_root: str | None, task: str, run_name: str | None, explicit:
     return path
 
 
-def _iteration(path: str) -> int:
-    from .checkpoints import checkpoint_iteration
-
-    return checkpoint_iteration(path)
-
-
-def resolve_checkpoint(path: str) -> str:
-    """A checkpoint file, or the newest checkpoint inside a run folder."""
-    if os.path.isdir(path):
-        ckpts = glob.glob(os.path.join(path, "model_*.pt"))
-        if not ckpts:
-            raise UserError(f"no model_*.pt checkpoint in '{path}'")
-        return max(ckpts, key=_iteration)
-    if not os.path.isfile(path):
-        raise UserError(f"checkpoint '{path}' does not exist")
-    return path
+def unique_paths(out_dir: str, stem: str, exts: Sequence[str]) -> list[str]:
+    """``out_dir/stem.ext`` for every ext, or ``stem_1``, ``stem_2``, ... so that none of them exists yet."""
+    i = 0
+    while True:
+        name = stem if i == 0 else f"{stem}_{i}"
+        paths = [os.path.join(out_dir, name + e) for e in exts]
+        if not any(os.path.exists(p) for p in paths):
+            return paths
+        i += 1
 
 
-def load_checkpoint(path: str) -> dict:
-    """Load a checkpoint dict with ``weights_only=True`` (pickled code never runs), with a one-line error when
-    the file is truncated, corrupt, holds pickled objects or is not an rsl-rl checkpoint."""
-    from .checkpoints import CheckpointError, read_checkpoint
+def write_json(path: str, data: dict) -> None:
+    """``data`` as indented JSON in a new file ``path`` (never over an existing one); numpy scalars and arrays
+    are written as numbers and lists."""
+    import numpy as np
 
-    try:
-        return read_checkpoint(path)
-    except CheckpointError as e:
-        raise UserError(str(e)) from None
+    def default(o):
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        raise TypeError(type(o).__name__)
 
-
-def find_checkpoint(checkpoint: str | None, log_root: str, task: str) -> tuple[str, dict]:
-    """(path, checkpoint dict) of ``--checkpoint`` (a file, or the newest checkpoint of a run folder that loads)
-    or, without it, of the newest loadable checkpoint of the newest run of ``task`` under ``log_root``.
-    Truncated/corrupt checkpoints inside a folder are skipped with a one-line warning on stderr; a file named
-    explicitly, or one holding pickled objects, is an error."""
-    from .checkpoints import CheckpointError, list_checkpoints, newest_loadable
-
-    if checkpoint and not os.path.isdir(checkpoint):
-        return resolve_checkpoint(checkpoint), load_checkpoint(checkpoint)
-    if checkpoint:
-        runs, where = [checkpoint], f"'{checkpoint}'"
-    else:
-        runs = sorted((d for d in glob.glob(os.path.join(log_root, task, "*")) if os.path.isdir(d)), reverse=True)
-        where = os.path.join(log_root, task)
-    seen = 0
-    for run in runs:
-        paths = list_checkpoints(run)
-        seen += len(paths)
-        try:
-            found = newest_loadable(paths)
-        except CheckpointError as e:
-            raise UserError(str(e)) from None
-        if found is not None:
-            return found
-    if seen:
-        raise UserError(f"no loadable checkpoint under {where}: all {seen} model_*.pt files are corrupt or truncated")
-    if checkpoint:
-        raise UserError(f"no model_*.pt checkpoint in '{checkpoint}'")
-    raise UserError(f"no checkpoint found under {where}; train first or pass --checkpoint")
-
-
-def run_checkpoint(load_run: str | None, checkpoint: str | None, log_root: str, task: str) -> str | None:
-    """Isaac Lab's ``--load_run RUN [--checkpoint NAME]`` as the ``--checkpoint`` path :func:`find_checkpoint`
-    takes; without ``load_run``, ``checkpoint`` unchanged (today's file-or-folder path, or None).
-
-    RUN names a run folder under ``<log_root>/<task>/``: that folder if it exists, else, as Isaac Lab reads it,
-    a regular expression matched at the start of the folder names, the last of the matches in sorted order (the
-    newest, the names starting with their timestamp). NAME is a checkpoint file name in that run: the file if it
-    exists, else a regular expression matched at the start of the run's ``*.pt`` names, the highest iteration
-    of the matches. Without NAME the run folder itself (its newest loadable checkpoint). A RUN or NAME that is a
-    path, or that matches nothing, is a :class:`UserError`."""
-    if load_run is None:
-        return checkpoint
-    root = os.path.join(log_root, task)
-    if not load_run or "/" in load_run or os.sep in load_run or load_run in (".", ".."):
-        raise UserError(f"--load_run '{load_run}' must be the name of a run folder under {root}, not a path "
-                        f"(pass a path with --checkpoint instead)")
-    run = os.path.join(root, load_run)
-    if not os.path.isdir(run):
-        runs = sorted(d for d in (os.listdir(root) if os.path.isdir(root) else [])
-                      if os.path.isdir(os.path.join(root, d)) and _matches(load_run, d))
-        if not runs:
-            raise UserError(f"--load_run '{load_run}': no run folder of that name under {root}")
-        run = os.path.join(root, runs[-1])
-    if checkpoint is None:
-        return run
-    if "/" in checkpoint or os.sep in checkpoint:
-        raise UserError(f"with --load_run, --checkpoint is a checkpoint file name in the run folder (such as "
-                        f"model_10.pt), got the path '{checkpoint}'")
-    path = os.path.join(run, checkpoint)
-    if os.path.isfile(path):
-        return path
-    names = [f for f in os.listdir(run) if f.endswith(".pt") and os.path.isfile(os.path.join(run, f))]
-    found = [f for f in names if _matches(checkpoint, f)]
-    if not found:
-        held = ", ".join(sorted(names, key=lambda f: -_iteration(f))[:5]) or "no .pt files"
-        raise UserError(f"--checkpoint '{checkpoint}': no such checkpoint in run folder {run} (it holds {held})")
-    return os.path.join(run, max(found, key=_iteration))
-
-
-def _matches(pattern: str, name: str) -> bool:
-    """``re.match(pattern, name)``; a pattern that is no regular expression matches nothing."""
-    try:
-        return re.match(pattern, name) is not None
-    except re.error:
-        return False
-
-
-def run_config_of(checkpoint: str) -> dict | None:
-    """The ``config.json`` saved beside a checkpoint, if any."""
-    cfg_path = os.path.join(os.path.dirname(os.path.abspath(checkpoint)), "config.json")
-    if os.path.isfile(cfg_path):
-        with open(cfg_path) as f:
-            return json.load(f)
-    return None
-
-
-def check_state_dict(path: str, name: str, saved: dict, model) -> None:
-    """Raise a UserError naming the first mismatching parameters between ``saved`` and ``model``."""
-    own = model.state_dict()
-    missing = [k for k in own if k not in saved]
-    extra = [k for k in saved if k not in own]
-    shape = [f"{k}: {tuple(getattr(saved[k], 'shape', ()))} vs {tuple(v.shape)}" for k, v in own.items()
-             if k in saved and tuple(getattr(saved[k], "shape", (-1,))) != tuple(v.shape)]
-    if missing or extra or shape:
-        what = []
-        if missing:
-            what.append(f"missing {', '.join(missing[:3])}{'...' if len(missing) > 3 else ''}")
-        if extra:
-            what.append(f"unexpected {', '.join(extra[:3])}{'...' if len(extra) > 3 else ''}")
-        if shape:
-            what.append(f"shape {'; '.join(shape[:2])}")
-        raise UserError(f"checkpoint '{path}' is incompatible with this {name} ({' | '.join(what)})")
+    with open(path, "x") as f:  # "x": never overwrite
+        json.dump(data, f, indent=1, default=default)

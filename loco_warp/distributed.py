@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-from .cli import TrainingError, UserError
+from .errors import TrainingError, UserError
 
 TORCHRUN_VARS = ("WORLD_SIZE", "RANK", "LOCAL_RANK")
 """Environment variables ``torchrun`` sets in every process it starts (``MASTER_ADDR``/``MASTER_PORT`` too)."""

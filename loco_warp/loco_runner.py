@@ -19,9 +19,17 @@ from itertools import chain
 import torch
 from rsl_rl.runners import OnPolicyRunner
 
-from .checkpoints import atomic_save, curriculum_state, list_checkpoints, prune_checkpoints, restore_curriculum
-from .cli import TrainingError, UserError, check_state_dict, load_checkpoint
+from .checkpoints import (
+    atomic_save,
+    check_state_dict,
+    curriculum_state,
+    list_checkpoints,
+    load_checkpoint,
+    prune_checkpoints,
+    restore_curriculum,
+)
 from .distributed import check_ranks_in_sync, init_process_group, rank_merging_logger_class, ranks_from_env
+from .errors import TrainingError, UserError
 from .rollout_stats import BLIND_SPREAD, action_spread, padding_waste
 from .stops import StopAfterIteration, TrainingInterrupted, is_out_of_memory
 
@@ -30,7 +38,7 @@ class LocoRunner(OnPolicyRunner):
     """rsl-rl's ``OnPolicyRunner`` made crash-safe (docs/reliability.md): checkpoints are written atomically,
     the newest ``keep_checkpoints`` of the run are kept (0: all), and they carry the env's curriculum;
     loading never unpickles code; a non-finite policy, a GPU out-of-memory error or a checkpoint that cannot
-    be written (disk full) stops training with one line (:class:`~loco_warp.cli.TrainingError`) and saves
+    be written (disk full) stops training with one line (:class:`~loco_warp.errors.TrainingError`) and saves
     nothing over the last good checkpoint. Ctrl-C (SIGINT) or SIGTERM finishes the iteration in progress,
     writes a final checkpoint of it and stops (:class:`TrainingInterrupted`); a second one of either abandons
     the iteration and stops at once, without a final checkpoint."""
@@ -75,7 +83,7 @@ class LocoRunner(OnPolicyRunner):
 
     def _guard_writer_start(self) -> None:
         """A W&B or Neptune writer that fails to start (rsl-rl starts it at the top of ``learn``: not logged in,
-        no network, a refused project) stops training with one line (:class:`~loco_warp.cli.UserError`)
+        no network, a refused project) stops training with one line (:class:`~loco_warp.errors.UserError`)
         instead of a traceback."""
         logger_cfg = self.cfg.get("logger", "tensorboard")
         if logger_cfg == "tensorboard":

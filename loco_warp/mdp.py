@@ -69,11 +69,6 @@ def energy(env) -> torch.Tensor:
     return torch.sum(env.joint_torque**2, dim=-1)
 
 
-def energy_integral(env) -> torch.Tensor:
-    """``||tau||^2`` integrated over the control step, ``sum_substeps ||tau||^2 * dt`` [N^2*m^2*s]."""
-    return env.torque_sq_integral
-
-
 def energy_dt(env) -> torch.Tensor:
     """Mean ``||tau||^2`` over the control step times the physics step, ``mean_substeps ||tau||^2 * dt``
     [N^2*m^2*s]: the LocoTransformer code's ``||tau||^2 * time_step``, averaged over the substeps."""
@@ -109,12 +104,6 @@ def terminated_by(env, terms: tuple[str, ...] | None = None) -> torch.Tensor:
 def lateral_velocity(env) -> torch.Tensor:
     """Squared lateral base velocity [m^2/s^2] (optional shaping term)."""
     return env.base_lin_vel_world[:, 1] ** 2
-
-
-def collision(env) -> torch.Tensor:
-    """1 while the robot touches an obstacle (optional shaping term)."""
-    obstacle_f, _ = env.sim.contact_forces()
-    return (obstacle_f > env.cfg.terminations.collision_force).float()
 
 
 def _term(func, weight, **params):

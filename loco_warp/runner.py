@@ -1,23 +1,18 @@
-"""Glue between a task, the env and rsl-rl's ``OnPolicyRunner`` (used by train.py, play.py, benchmark.py)."""
+"""Glue between a task, the env and rsl-rl's ``OnPolicyRunner``: configs from the task and the flags, the env,
+the runner, a run's ``config.json``, and a trained policy loaded back (the scripts and :mod:`loco_warp.commands`)."""
 
 from __future__ import annotations
 
-import ast
 import json
 import os
 import sys
+from dataclasses import dataclass
+from typing import Any
 
-from .cli import (
-    UserError,
-    apply_override,
-    find_checkpoint,
-    get_task_or_fail,
-    run_checkpoint,
-    run_config_of,
-    warp_compile_count,
-    warp_compile_report,
-)
+from .checkpoints import find_checkpoint, run_checkpoint, run_config_of
+from .cli import apply_override, get_task_or_fail, warp_compile_count, warp_compile_report
 from .config import to_dict
+from .errors import UserError
 
 
 def build_configs(args, play: bool = False):
@@ -44,8 +39,7 @@ def build_configs(args, play: bool = False):
     if getattr(args, "log_project_name", None):  # as Isaac Lab: the project of either service
         train_cfg.wandb_project = train_cfg.neptune_project = args.log_project_name
     for assignment in getattr(args, "set", []) or []:
-        for one in _legacy_override(assignment):
-            apply_override({"env": env_cfg, "train": train_cfg}, one)
+        apply_override({"env": env_cfg, "train": train_cfg}, assignment)
     env_cfg.steps_per_iteration = train_cfg.num_steps_per_env
     if not 0.0 < train_cfg.torch_memory_fraction <= 1.0:
         raise UserError(f"train.torch_memory_fraction must be in (0, 1], got {train_cfg.torch_memory_fraction}")
@@ -53,45 +47,6 @@ def build_configs(args, play: bool = False):
 
     validate_configs(env_cfg, train_cfg)  # types, ranges and choices of every field, before anything is built
     return spec, env_cfg, train_cfg
-
-
-LEGACY_MODEL_PATH = "train.policy_kwargs"
-"""Deprecated ``--set`` path of the model's settings, mapped onto ``train.model``
-(:data:`~loco_warp.train_cfg.MODEL_ARGS`)."""
-
-
-def _legacy_override(assignment: str) -> list[str]:
-    """``--set`` assignments for ``assignment``: itself, or for the deprecated ``train.policy_kwargs.KEY=VALUE`` /
-    ``train.policy_kwargs={...}`` the ``train.model`` ones it means, with a one-line warning on stderr."""
-    path, sep, text = assignment.partition("=")
-    if not sep or not (path == LEGACY_MODEL_PATH or path.startswith(LEGACY_MODEL_PATH + ".")):
-        return [assignment]
-    from .train_cfg import legacy_model_paths
-
-    key = path[len(LEGACY_MODEL_PATH) + 1:]
-    if key:
-        if "." in key:
-            raise UserError(f"unknown config field '{path}'")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-        kwargs = {key: value}
-    else:
-        try:
-            kwargs = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            kwargs = None
-        if not isinstance(kwargs, dict):
-            raise UserError(f"'{path}' expects a dict of model arguments, got '{text}'")
-    try:
-        paths = legacy_model_paths(kwargs)
-    except ValueError as e:
-        raise UserError(str(e)) from None
-    new = [f"train.{p}={v!r}" for p, v in paths.items()]
-    print(f"warning: --set {path} is deprecated; use --set {' '.join(new) or 'train.model.<field>=...'}",
-          file=sys.stderr, flush=True)
-    return new
 
 
 NEPTUNE_ENV = ("NEPTUNE_API_TOKEN", "NEPTUNE_USERNAME")
@@ -218,7 +173,7 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from
                     distributed: dict | None = None) -> None:
     """Write ``config.json``: the resolved configs, observation shapes and, for a resumed run, ``resumed_from``
     (``checkpoint`` path, parent ``run`` folder name, ``iteration``, training ``wall_clock_s`` up to it), which
-    lets :func:`~loco_warp.evaluation.chain_runs` draw a run continued over several sessions as one curve; for
+    lets :func:`~loco_warp.runs.chain_runs` draw a run continued over several sessions as one curve; for
     a distributed run ``distributed`` (``world_size``, ``backend``, ``num_envs_per_rank``, ``seed_of_rank_0``:
     ``env.num_envs`` is per rank, an iteration collects ``world_size`` times as many samples)."""
     obs = env.get_observations()
@@ -240,7 +195,7 @@ def save_run_config(log_dir: str, env, env_cfg, train_cfg, rsl_cfg, resumed_from
 
 
 def load_into_runner(runner, path: str, ckpt: dict, load_optimizer: bool) -> dict:
-    """Load a checkpoint read by :func:`~loco_warp.cli.load_checkpoint` into ``runner``. ``load_optimizer=True``
+    """Load a checkpoint read by :func:`~loco_warp.checkpoints.load_checkpoint` into ``runner``. ``load_optimizer=True``
     resumes training: optimizer state, iteration counter and the env's curriculum are restored too; a
     checkpoint with the weights only (``bank.py --release``) resumes with a fresh optimizer, said on stderr.
     Returns the checkpoint's ``infos``."""
@@ -275,39 +230,25 @@ def check_obs_compatible(path: str, run_cfg: dict | None, env) -> None:
         )
 
 
-def saved_activation(run_cfg: dict | None) -> str | None:
-    """MLP activation a saved run was trained with; runs from before it was configurable (their saved actor
-    config names none) used ReLU. None without a saved actor config."""
-    actor = ((run_cfg or {}).get("rsl_rl") or {}).get("actor")
-    return None if actor is None else actor.get("activation", "relu")
-
-
 def saved_model(run_cfg: dict):
-    """``(ModelCfg, source)``: the model settings of a saved run config, from its ``train.model`` or, for a run
-    saved before ``train.model`` existed, from its ``train.policy_kwargs`` (TokenModel constructor overrides of
-    the defaults, mapped by :func:`~loco_warp.train_cfg.legacy_model_paths`; a ``mixed_precision`` there is no
-    model setting and is dropped) with the activation fallback of :func:`saved_activation`. ValueError (one line)
-    for a key that names no field."""
-    from .train_cfg import ModelCfg, legacy_model_paths, model_cfg_from_dict, set_field
+    """The :class:`~loco_warp.train_cfg.ModelCfg` of a saved run config (its ``train.model``), or None where it
+    holds none. ValueError (one line) for a key that names no field."""
+    from .train_cfg import model_cfg_from_dict
 
-    train = run_cfg.get("train") or {}
-    if isinstance(train.get("model"), dict):
-        return model_cfg_from_dict(train["model"]), "train.model"
-    model = ModelCfg()
-    for path, value in legacy_model_paths(dict(train.get("policy_kwargs") or {})).items():
-        if path.startswith("model."):
-            set_field(model, path.removeprefix("model."), value)
-    if saved_activation(run_cfg) == "relu" and "activation" not in (train.get("policy_kwargs") or {}):
-        model.activation = "relu"
-    return model, "train.policy_kwargs"
+    model = (run_cfg.get("train") or {}).get("model")
+    if not isinstance(model, dict):
+        return None
+    try:
+        return model_cfg_from_dict(model)
+    except ValueError as e:
+        raise ValueError(f"train.model: {e}") from None
 
 
 def find_trained_policy(args, task_name: str, train_cfg):
     """Checkpoint of ``--checkpoint`` (file or run folder), of ``--load_run`` (with ``--checkpoint`` a file
-    name in that run; :func:`~loco_warp.cli.run_checkpoint`) or the newest run of the task; the policy settings
-    saved beside it (``policy``, ``train.model`` or an old run's ``train.policy_kwargs``, ``shared_trunk``)
-    replace the task's defaults and the ``--set`` ones. Returns (path, checkpoint dict, saved run config or
-    None)."""
+    name in that run; :func:`~loco_warp.checkpoints.run_checkpoint`) or the newest run of the task; the policy
+    settings saved beside it (``policy``, ``train.model``, ``shared_trunk``) replace the task's defaults and the
+    ``--set`` ones. Returns (path, checkpoint dict, saved run config or None)."""
     from .validation import validate_model
 
     checkpoint = run_checkpoint(getattr(args, "load_run", None), args.checkpoint, args.log_root, task_name)
@@ -317,13 +258,51 @@ def find_trained_policy(args, task_name: str, train_cfg):
         train_cfg.policy = run_cfg.get("policy", train_cfg.policy)
         where = f"the run config beside checkpoint '{path}'"
         try:
-            train_cfg.model, source = saved_model(run_cfg)
+            model = saved_model(run_cfg)
         except ValueError as e:
             raise UserError(f"{where}: {e}") from None
-        try:
-            validate_model(train_cfg)
-        except UserError as e:
-            raise UserError(f"{where} ({source}): {e}") from None
+        if model is not None:
+            train_cfg.model = model
+            try:
+                validate_model(train_cfg)
+            except UserError as e:
+                raise UserError(f"{where} (train.model): {e}") from None
         # Runs from before the shared trunk existed had separate actor and critic backbones.
         train_cfg.shared_trunk = bool(run_cfg.get("train", {}).get("shared_trunk", False))
     return path, ckpt, run_cfg
+
+
+@dataclass
+class TrainedPolicy:
+    """What :func:`load_trained_policy` returns."""
+
+    spec: Any
+    """The task's :class:`~loco_warp.registry.TaskSpec`."""
+    env_cfg: Any
+    """The env's resolved config."""
+    train_cfg: Any
+    """The resolved train config, with the run's saved policy settings."""
+    path: str
+    """The checkpoint file."""
+    ckpt: dict
+    """The checkpoint dict (weights-only loaded)."""
+    run_cfg: dict | None
+    """The run's ``config.json``, None where there is none beside the checkpoint."""
+    env: Any
+    """The env (:class:`~loco_warp.env.LocoEnv`)."""
+    runner: Any
+    """The :class:`~loco_warp.loco_runner.LocoRunner` holding the weights."""
+
+
+def load_trained_policy(args) -> TrainedPolicy:
+    """A trained policy ready to roll out (play.py, evaluate.py): the play configs of ``args``
+    (:func:`build_configs`), the checkpoint it names with the policy settings saved beside it
+    (:func:`find_trained_policy`), the env (checked to give the observations the policy was trained on) and a
+    runner without a run folder holding the checkpoint's weights."""
+    spec, env_cfg, train_cfg = build_configs(args, play=True)
+    path, ckpt, run_cfg = find_trained_policy(args, spec.name, train_cfg)
+    env = make_env(env_cfg)
+    check_obs_compatible(path, run_cfg, env)
+    runner, _ = make_runner(env, train_cfg, log_dir=None)
+    load_into_runner(runner, path, ckpt, load_optimizer=False)
+    return TrainedPolicy(spec, env_cfg, train_cfg, path, ckpt, run_cfg, env, runner)

@@ -37,16 +37,6 @@ def rugged_blocks(cfg: TerrainCfg, rng: np.random.Generator, *, shape, difficult
     return np.clip(h, 0.0, cfg.max_height)
 
 
-def wave(cfg: TerrainCfg, rng: np.random.Generator, *, shape, difficulty: float, wavelength: float = 1.5):
-    """Smooth random waves of amplitude ``difficulty * max_height`` (an example of a second generator)."""
-    ny, nx = shape
-    x = np.arange(nx) * cfg.cell_size
-    y = np.arange(ny)[:, None] * cfg.cell_size
-    phase = rng.uniform(0, 2 * np.pi, size=2)
-    h = np.sin(2 * np.pi * x / wavelength + phase[0]) * np.cos(2 * np.pi * y / wavelength + phase[1])
-    return (0.5 * (h + 1.0) * difficulty * cfg.max_height).astype(np.float32)
-
-
 class Terrain:
     """Built from :class:`TerrainCfg`. ``heights [ny, nx]`` (torch, on the env device) holds the ground height [m]
     at ``x = x0 + ix * cell``, ``y = y0 + iy * cell``; tile (row r, col c) spans

@@ -96,8 +96,7 @@ MODEL_ARGS: dict[str, str] = {
     "scan_fast_math": "scan.experimental.fast_math", "scan_reduce": "scan.experimental.reduce",
     "scan_state_split": "scan.experimental.state_split", "scan_max_registers": "scan.experimental.max_registers",
 }
-"""TokenModel constructor argument -> field path in :class:`ModelCfg`; also how the deprecated
-``train.policy_kwargs`` keys (runs saved before ``train.model``, old ``--set`` lines) map onto ``train.model``."""
+"""TokenModel constructor argument -> field path in :class:`ModelCfg`."""
 
 
 def _get(obj: Any, path: str) -> Any:
@@ -120,22 +119,6 @@ def set_field(root: Any, path: str, value: Any) -> None:
     if isinstance(getattr(obj, leaf), tuple) and isinstance(value, list):
         value = tuple(value)
     setattr(obj, leaf, value)
-
-
-def legacy_model_paths(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Deprecated ``train.policy_kwargs`` (TokenModel constructor overrides) -> ``{path under train: value}``:
-    ``scan_reduce`` -> ``model.scan.experimental.reduce``, ``mixed_precision`` -> ``mixed_precision``;
-    ``scan_max_registers=0`` (the compiler's choice) -> None. ValueError (one line) for any other key."""
-    out: dict[str, Any] = {}
-    for key, value in policy_kwargs.items():
-        if key == "mixed_precision":
-            out["mixed_precision"] = value
-        elif key in MODEL_ARGS:
-            out[f"model.{MODEL_ARGS[key]}"] = None if key == "scan_max_registers" and value == 0 else value
-        else:
-            raise ValueError(f"unknown config field 'train.policy_kwargs.{key}' (model arguments: "
-                             f"{', '.join([*MODEL_ARGS, 'mixed_precision'])})")
-    return out
 
 
 def model_cfg_from_dict(data: dict[str, Any]) -> ModelCfg:

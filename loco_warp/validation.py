@@ -2,7 +2,7 @@
 
 :func:`validate_configs` runs at the end of :func:`loco_warp.runner.build_configs`, after the task factories and
 every ``--set`` override, so a bad value fails at once with a one-line
-:class:`loco_warp.cli.UserError` that names the field as ``--set`` spells it and the value.
+:class:`loco_warp.errors.UserError` that names the field as ``--set`` spells it and the value.
 
 The dataclass tree is walked generically: every field's value must match its annotation
 (``typing.get_type_hints``: ``int``, ``float``, ``bool``, ``str``, ``X | None``, ``tuple[...]``, ``dict[...]``,
@@ -26,8 +26,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from .cli import UserError
 from .config import CameraCfg, DomainRandCfg, EnvCfg, FaultCfg, ObstacleCfg, SimCfg, TerminationCfg, TerrainCfg
+from .errors import UserError
 from .train_cfg import LOGGERS, SCAN_IMPLS, ExperimentalScanCfg, ModelCfg, PPOCfg, ScanCfg, TrainCfg
 
 

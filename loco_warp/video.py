@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from .cli import UserError
+from .errors import UserError
 
 VIDEO_FORMATS = (".mp4", ".gif")
 USD_FORMATS = (".usd", ".usda", ".usdc")

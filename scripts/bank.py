@@ -25,12 +25,10 @@ import glob
 import json
 import os
 import shutil
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from loco_warp.checkpoints import checkpoint_iteration
-from loco_warp.cli import UserError, run_main
+from loco_warp.checkpoints import checkpoint_iteration, load_checkpoint, resolve_checkpoint
+from loco_warp.cli import run_main
+from loco_warp.errors import UserError
 
 
 def _segment_files(run_dir: str) -> tuple[str, list[str]]:
@@ -91,8 +89,6 @@ def bank_run(source: str, bank: str, where: str, release: bool = False) -> str:
     """File ``source`` (run folder or checkpoint) into ``bank``; returns the banked checkpoint's path. With
     ``release`` the banked file holds the weights only (no optimizer state)."""
     import torch
-
-    from loco_warp.cli import load_checkpoint, resolve_checkpoint
 
     ckpt_path = resolve_checkpoint(source)
     run_dir = source if os.path.isdir(source) else os.path.dirname(os.path.abspath(source))

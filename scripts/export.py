@@ -6,11 +6,9 @@
 from __future__ import annotations
 
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from loco_warp.cli import UserError, make_parser, run_main
+from loco_warp.cli import make_parser, run_main
+from loco_warp.errors import UserError
 from loco_warp.runner import build_configs, find_trained_policy, load_into_runner, make_env, make_runner
 
 

@@ -17,16 +17,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from loco_warp.cli import UserError, _Parser, run_main
-from loco_warp.evaluation import PLOT_AXES, chain_runs, find_runs, group_runs, plot_curves, read_run, unique_paths
+from loco_warp.cli import Parser, run_main, unique_paths
+from loco_warp.errors import UserError
+from loco_warp.plotting import PLOT_AXES, plot_curves
+from loco_warp.runs import chain_runs, find_runs, group_runs, read_run
 
 
 def main() -> None:
-    p = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", metavar="RUN", help="run folders or folders holding runs")
     p.add_argument("--out", default=None, metavar="DIR", help="where the PNGs go")
     p.add_argument("--group", choices=("policy", "run"), default="policy",

@@ -8,9 +8,6 @@ Outputs go to --out (default snapshots/<task>, ignored by git).
 from __future__ import annotations
 
 import os
-import sys
-
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch
 

@@ -20,9 +20,9 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # run from a checkout too
-
-from loco_warp.cli import UserError, make_parser, new_run_dir, non_negative_int, positive_int, run_main
+from loco_warp.checkpoints import CheckpointError, check_state_dict, list_checkpoints, read_checkpoint
+from loco_warp.cli import make_parser, non_negative_int, positive_int, run_main
+from loco_warp.errors import UserError
 
 CSV_NAME = "soak.csv"
 END_NAME = "soak_end.json"
@@ -61,9 +61,6 @@ def check_checkpoint(path: str, runner=None) -> str | None:
     """None if ``path`` reads back with weights only, holds finite weights and (given ``runner``) fits its models;
     else what is wrong, in one line."""
     import torch
-
-    from loco_warp.checkpoints import CheckpointError, read_checkpoint
-    from loco_warp.cli import check_state_dict
 
     try:
         ckpt = read_checkpoint(path)
@@ -108,8 +105,6 @@ class SoakLog:
             print(f"soak: checkpoint check failed: {problem}", file=sys.stderr, flush=True)
 
     def __call__(self, runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
-        from loco_warp.checkpoints import list_checkpoints
-
         now = time.time()
         env, inj = self.env, self.env.faults
         nan_total = int(env.nan_resets_total)
@@ -131,36 +126,27 @@ def write_end(log_dir: str, status: str, message: str = "") -> None:
 
 
 def train(args) -> None:
+    """Train as train.py does (:func:`~loco_warp.commands.train.start_training`), with the faults of the flags
+    and the health log; ``soak_end.json`` says how the run ended."""
     import torch
 
-    from loco_warp.runner import build_configs, make_env, make_runner, save_run_config
+    from loco_warp.commands.train import start_training
 
     torch.set_num_threads(args.threads)
+    if os.path.exists(os.path.join(args.log_dir, CSV_NAME)):
+        raise UserError(f"log dir '{args.log_dir}' already holds a {CSV_NAME}; pick another --log_dir")
     faults = [f"env.faults.state_fraction={args.state_fraction}", f"env.faults.depth_fraction={args.depth_fraction}"]
     args.set = faults + list(args.set)  # the user's --set comes later and wins
-    spec, env_cfg, train_cfg = build_configs(args)
-    log_dir = args.log_dir
-    if os.path.exists(os.path.join(log_dir, CSV_NAME)):
-        raise UserError(f"log dir '{log_dir}' already holds a {CSV_NAME}; pick another --log_dir")
-    existed = os.path.isdir(log_dir)
-    log_dir = new_run_dir(None, spec.name, None, log_dir)
-    try:
-        env = make_env(env_cfg)
-        runner, rsl_cfg = make_runner(env, train_cfg, log_dir, "", keep_checkpoints=args.keep_checkpoints)
-    except BaseException:
-        if not existed and os.path.isdir(log_dir) and not os.listdir(log_dir):
-            os.rmdir(log_dir)
-        raise
-    save_run_config(log_dir, env, env_cfg, train_cfg, rsl_cfg)
+    run = start_training(args)
+    runner, log_dir, f = run.runner, run.log_dir, run.env_cfg.faults
     soak = SoakLog(runner, log_dir)
-    f = env_cfg.faults
-    print(f"soak: task {spec.name} | {env.num_envs} envs on {env.device} | policy {train_cfg.policy} | "
+    print(f"soak: task {run.spec.name} | {run.env.num_envs} envs on {run.env.device} | policy {run.train_cfg.policy} | "
           f"{torch.get_num_threads()} torch thread(s) | faults state {f.state_fraction} depth {f.depth_fraction} "
           f"overflow {f.overflow_fraction} ({f.kind}) | logs {log_dir} | pid {os.getpid()}", flush=True)
     write_end(log_dir, "running")
     soak.start()
     try:
-        runner.learn(train_cfg.max_iterations, init_at_random_ep_len=train_cfg.init_at_random_ep_len)
+        runner.learn(run.train_cfg.max_iterations, init_at_random_ep_len=run.train_cfg.init_at_random_ep_len)
     except BaseException as e:
         write_end(log_dir, "stopped", f"{type(e).__name__}: {' '.join(str(e).split())}"[:2000])
         raise
@@ -193,8 +179,6 @@ def read_rows(run_dir: str) -> list[dict]:
 
 def report(run_dir: str) -> list[str]:
     """The summary lines of the soak run in ``run_dir``."""
-    from loco_warp.checkpoints import list_checkpoints
-
     rows = read_rows(run_dir)
     num = {k: [float(r[k]) for r in rows] for k in COLUMNS if k != "mean_return"}
     it, n = num["iteration"], len(rows)

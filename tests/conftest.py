@@ -11,6 +11,8 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+# The scripts and workers the tests start import this checkout, whatever copy of loco_warp is installed.
+os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (ROOT, os.environ.get("PYTHONPATH")) if p)
 
 
 def make_env(task: str = "thin_walls", num_envs: int = 4, play: bool = False, **overrides):

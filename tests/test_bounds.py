@@ -17,7 +17,7 @@ import pytest
 import torch
 from conftest import make_env
 
-from loco_warp.cli import TrainingError, UserError
+from loco_warp.errors import TrainingError, UserError
 from loco_warp.runner import build_configs, make_runner
 from loco_warp.train_cfg import ModelCfg, PPOCfg, TrainCfg
 from loco_warp.validation import CONSTRAINTS, FLOAT32_MAX, NOISE_STD, Bound

@@ -305,7 +305,7 @@ def thin_env():
 
 
 def test_non_finite_actions_stop_training_without_saving(thin_env, tmp_path):
-    from loco_warp.cli import TrainingError
+    from loco_warp.errors import TrainingError
 
     runner = _runner(thin_env, str(tmp_path), save_interval=1)
     runner.learn(2)
@@ -322,7 +322,7 @@ def test_non_finite_actions_stop_training_without_saving(thin_env, tmp_path):
 
 
 def test_non_finite_parameters_after_an_update_stop_training_without_saving(thin_env, tmp_path, monkeypatch):
-    from loco_warp.cli import TrainingError
+    from loco_warp.errors import TrainingError
 
     runner = _runner(thin_env, str(tmp_path), save_interval=1)
     runner.learn(1)
@@ -342,7 +342,7 @@ def test_non_finite_parameters_after_an_update_stop_training_without_saving(thin
 
 
 def test_checkpoint_with_non_finite_parameters_is_refused(thin_env, tmp_path):
-    from loco_warp.cli import UserError
+    from loco_warp.errors import UserError
     from loco_warp.runner import load_into_runner
 
     runner = _runner(thin_env)
@@ -361,7 +361,8 @@ def test_checkpoint_with_non_finite_parameters_is_refused(thin_env, tmp_path):
     torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 18.00 GiB"),  # PyTorch
 ])
 def test_gpu_out_of_memory_ends_with_one_line_naming_the_settings(thin_env, tmp_path, monkeypatch, capsys, error):
-    from loco_warp.cli import TrainingError, run_main
+    from loco_warp.cli import run_main
+    from loco_warp.errors import TrainingError
 
     runner = _runner(thin_env, str(tmp_path))
     runner.learn(1)

@@ -10,8 +10,8 @@ import sys
 import pytest
 from conftest import ROOT, assert_one_line_error, run_script
 
-from loco_warp.cli import UserError
 from loco_warp.distributed import Ranks, backend_for, rank_device, ranks_from_env
+from loco_warp.errors import UserError
 
 
 def torchrun(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:

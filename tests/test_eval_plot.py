@@ -12,19 +12,10 @@ import torch
 from conftest import assert_one_line_error as _one_line_error
 from conftest import run_script as run
 
-from loco_warp.evaluation import (
-    EpisodeRecorder,
-    aggregate,
-    chain_runs,
-    curve_x,
-    episode_quotas,
-    find_runs,
-    mean_band,
-    read_run,
-    run_episodes,
-    summarize,
-    unique_paths,
-)
+from loco_warp.cli import unique_paths
+from loco_warp.evaluation import EpisodeRecorder, aggregate, episode_quotas, run_episodes, summarize
+from loco_warp.plotting import curve_x, mean_band
+from loco_warp.runs import chain_runs, find_runs, read_run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = ["--set", "env.episode_length=40"]

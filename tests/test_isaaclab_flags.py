@@ -8,7 +8,9 @@ import os
 import pytest
 from conftest import assert_one_line_error, run_script
 
-from loco_warp.cli import UserError, make_parser, run_checkpoint
+from loco_warp.checkpoints import run_checkpoint
+from loco_warp.cli import make_parser
+from loco_warp.errors import UserError
 
 
 @pytest.fixture

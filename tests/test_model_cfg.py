@@ -1,9 +1,9 @@
-"""The typed model config (``train.model``), its deprecated ``train.policy_kwargs`` alias and old run configs,
-and the rsl-rl construction hooks the algorithms use (storage class, learning-rate bounds, module-level runner)."""
+"""The typed model config (``train.model``), the run configs that carry it, and the rsl-rl construction hooks the
+algorithms use (storage class, learning-rate bounds, module-level runner)."""
 
 from __future__ import annotations
 
-import copy
+import glob
 import inspect
 import json
 import os
@@ -19,9 +19,10 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import resolve_callable
 from tensordict import TensorDict
 
-from loco_warp.cli import UserError
+from loco_warp.algorithms import LocoPPO
 from loco_warp.config import to_dict
-from loco_warp.models import LocoPPO, TokenModel
+from loco_warp.errors import UserError
+from loco_warp.models import TokenModel
 from loco_warp.models.storage import PackedRolloutStorage
 from loco_warp.runner import build_configs, find_trained_policy, saved_model
 from loco_warp.train_cfg import MODEL_ARGS, ModelCfg, TrainCfg, model_cfg_from_dict, to_rsl_rl
@@ -74,19 +75,6 @@ def test_every_model_field_is_settable_saved_and_read_back():
     assert to_rsl_rl(TrainCfg(), 8)["actor"]["scan_max_registers"] == 0  # None: the compiler's choice
 
 
-def test_deprecated_policy_kwargs_alias_maps_onto_train_model_with_one_warning(capsys):
-    train = _configs("train.policy_kwargs.scan_reduce=shuffle", "train.policy_kwargs.scan_max_registers=0",
-                     "train.policy_kwargs={'activation': 'relu', 'proprio_hidden': (64,)}")
-    assert train.model.scan.experimental.reduce == "shuffle" and train.model.scan.experimental.max_registers is None
-    assert train.model.activation == "relu" and train.model.proprio_hidden == (64,)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all(ln.startswith("warning: ") and "deprecated" in ln for ln in err), err
-    assert "train.model.scan.experimental.reduce" in err[0]
-    assert _configs("train.policy_kwargs.mixed_precision=True").mixed_precision is True
-    with pytest.raises(UserError, match="^'train.policy_kwargs' expects a dict"):
-        _configs("train.policy_kwargs=3")
-
-
 def test_model_rules_across_fields_and_policy():
     with pytest.raises(UserError, match="^train.model.d_model must be a multiple of train.model.num_heads"):
         _configs("train.model.d_model=30", policy="transformer")
@@ -106,42 +94,37 @@ def _run(tmp_path, config: dict):
     return cfg
 
 
-def test_old_run_configs_map_onto_train_model(tmp_path):
-    """A config.json from before train.model: its train.policy_kwargs (constructor overrides of the defaults)
-    and the ReLU fallback of runs that named no activation; a new one: its train.model."""
-    old = {"policy": "mamba", "train": {"shared_trunk": True, "policy_kwargs": {
-        "d_model": 64, "scan_reduce": "shuffle", "scan_max_registers": 0, "proprio_hidden": [64]}},
-        "rsl_rl": {"actor": {"activation": "elu"}}}
-    cfg = _run(tmp_path, old)
-    assert (cfg.model.d_model, cfg.model.proprio_hidden, cfg.model.activation) == (64, (64,), "elu")
-    assert cfg.model.scan.experimental.reduce == "shuffle" and cfg.model.scan.experimental.max_registers is None
-    assert cfg.shared_trunk is True
-    relu = copy.deepcopy(old)
-    relu["rsl_rl"]["actor"] = {"backbone": "mamba"}
-    assert _run(tmp_path, relu).model.activation == "relu"
+def test_saved_run_config_sets_the_model(tmp_path):
+    """The train.model of the config.json beside a checkpoint replaces the task's and --set's; a config without
+    one leaves them; a bad one is a one-line error naming the field."""
     new = {"policy": "mamba", "train": to_dict(TrainCfg(model=ModelCfg(d_model=48, activation="relu")))}
     cfg = _run(tmp_path, json.loads(json.dumps(new)))
-    assert cfg.model == ModelCfg(d_model=48, activation="relu")
-    for bad, needle in (({"bogus": 1}, "train.policy_kwargs.bogus"), ({"d_model": 0}, "train.model.d_model")):
-        broken = copy.deepcopy(old)
-        broken["train"]["policy_kwargs"] = bad
+    assert cfg.model == ModelCfg(d_model=48, activation="relu") and cfg.shared_trunk is True
+    assert _run(tmp_path, {"policy": "mamba", "train": {"shared_trunk": True}}).model.d_model == 7
+    for bad, needle in (({"bogus": 1}, "train.model: unknown config field 'bogus'"),
+                        ({"d_model": 0}, "train.model.d_model")):
         with pytest.raises(UserError) as e:
-            _run(tmp_path, broken)
+            _run(tmp_path, {"policy": "mamba", "train": {"model": bad}})
         assert "\n" not in str(e.value) and "config beside checkpoint" in str(e.value) and needle in str(e.value)
 
 
-def test_committed_old_format_run_maps_and_plays(tmp_path):
-    """The first banked segment of pretrained/thin_walls/mamba was saved with train.policy_kwargs: the banked
-    checkpoint beside that config loads and plays (play.py only reads the run folder), and the bank plays one
-    whole episode."""
-    old_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
-    with open(old_cfg) as f:
-        saved = json.load(f)
-    assert "policy_kwargs" in saved["train"] and "model" not in saved["train"]  # the old format
-    assert saved_model(saved) == (ModelCfg(), "train.policy_kwargs")
+def test_banked_run_configs_hold_train_model_and_play(tmp_path):
+    """Every config.json under pretrained/ carries its model as train.model; the first banked segment of
+    pretrained/thin_walls/mamba (migrated from the untyped model settings) resolves to the default model, the
+    banked checkpoint beside that config plays (play.py only reads the run folder), and the bank plays one whole
+    episode."""
+    configs = glob.glob(os.path.join(ROOT, "pretrained", "**", "config.json"), recursive=True)
+    assert len(configs) > 10
+    for path in configs:
+        with open(path) as f:
+            train = json.load(f)["train"]
+        assert isinstance(train.get("model"), dict) and "policy_kwargs" not in train, path
+    first_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
+    with open(first_cfg) as f:
+        assert saved_model(json.load(f)) == ModelCfg()
     ckpt = sorted(n for n in os.listdir(PRETRAINED) if n.startswith("model_"))[-1]
     shutil.copy(os.path.join(PRETRAINED, ckpt), tmp_path / ckpt)
-    shutil.copy(old_cfg, tmp_path / "config.json")
+    shutil.copy(first_cfg, tmp_path / "config.json")
     before = sorted(os.listdir(PRETRAINED))
     r = run_script("play.py", "--checkpoint", str(tmp_path), "--episodes", "1", "--max_steps", "30", "--num_envs",
                    "2", "--device", "cpu")
@@ -201,8 +184,8 @@ def test_algorithm_builds_its_storage_through_construct_algorithm(policy, packed
 
 def test_construct_algorithm_builds_what_rsl_rl_builds():
     """Same seed: LocoPPO.construct_algorithm makes the same models (same construction order) as rsl-rl's own."""
-    ours = _construct(resolve_callable("loco_warp.models:SharedTrunkPPO"), packed=False)
-    theirs = _construct(type("Plain", (resolve_callable("loco_warp.models:SharedTrunkPPO"),),
+    ours = _construct(resolve_callable("loco_warp.algorithms:SharedTrunkPPO"), packed=False)
+    theirs = _construct(type("Plain", (resolve_callable("loco_warp.algorithms:SharedTrunkPPO"),),
                              {"construct_algorithm": staticmethod(PPO.construct_algorithm)}), packed=False)
     for a, b in ((ours._raw_actor, theirs._raw_actor), (ours._raw_critic, theirs._raw_critic)):
         sa, sb = a.state_dict(), b.state_dict()
@@ -211,7 +194,7 @@ def test_construct_algorithm_builds_what_rsl_rl_builds():
 
 def test_learning_rate_bounds_are_an_optimizer_hook_not_a_property():
     assert "learning_rate" not in vars(LocoPPO)  # a plain attribute, as rsl-rl's PPO has it
-    alg = _construct(resolve_callable("loco_warp.models:SharedTrunkPPO"))
+    alg = _construct(resolve_callable("loco_warp.algorithms:SharedTrunkPPO"))
     alg.learning_rate = 5.0  # what rsl-rl's schedule might write
     for g in alg.optimizer.param_groups:
         g["lr"] = 5.0

@@ -10,7 +10,8 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import resolve_class
 from tensordict import TensorDict
 
-from loco_warp.models import SharedTrunkPPO, SharedValueHead, TokenModel, model_cfgs
+from loco_warp.algorithms import SharedTrunkPPO
+from loco_warp.models import SharedValueHead, TokenModel, model_cfgs
 from loco_warp.models.storage import PackedRolloutStorage
 
 SMALL = {"d_model": 32, "num_tokens": 32, "proprio_hidden": (32,), "head_hidden": (32,)}
@@ -231,31 +232,27 @@ def test_adaptive_learning_rate_stays_under_its_ceiling():
     assert ppo.learning_rate == 1e-5 and all(g["lr"] == 1e-5 for g in ppo.optimizer.param_groups)
 
 
-def test_mlps_are_elu_and_old_relu_runs_load_as_relu(tmp_path):
+def test_mlps_are_elu_and_a_relu_run_loads_as_relu(tmp_path):
     import json
     from types import SimpleNamespace
 
+    from loco_warp.config import to_dict
     from loco_warp.runner import find_trained_policy
-    from loco_warp.train_cfg import TrainCfg
+    from loco_warp.train_cfg import ModelCfg, TrainCfg
 
     ppo = _ppo("mamba")
     assert any(isinstance(m, torch.nn.ELU) for m in ppo.actor.head.modules())
     assert any(isinstance(m, torch.nn.ELU) for m in ppo.critic.head.modules())
     assert not any(isinstance(m, torch.nn.ReLU) for m in ppo.actor.head.modules())
-    # A run saved before the activation was configurable (no "activation" in its actor config) plays as ReLU.
-    run = tmp_path / "old_run"
+    # A run saved with ReLU MLPs (its train.model says so) plays as ReLU.
+    run = tmp_path / "relu_run"
     run.mkdir()
     torch.save({"actor_state_dict": {}, "critic_state_dict": {}, "iter": 1}, run / "model_1.pt")
-    (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
-                                                 "rsl_rl": {"actor": {"backbone": "mamba"}}}))
+    saved = {"policy": "mamba", "train": {"model": to_dict(ModelCfg(activation="relu"))}}
+    (run / "config.json").write_text(json.dumps(saved))
     cfg = TrainCfg()
     find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_walls", cfg)
     assert cfg.model.activation == "relu"
-    (run / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"policy_kwargs": {}},
-                                                 "rsl_rl": {"actor": {"activation": "elu"}}}))
-    cfg = TrainCfg()
-    find_trained_policy(SimpleNamespace(checkpoint=str(run), log_root=str(tmp_path)), "thin_walls", cfg)
-    assert cfg.model.activation == "elu"
 
 
 def test_init_noise_std_sets_the_initial_action_std():

@@ -38,7 +38,7 @@ def test_every_task_builds_steps_and_has_consistent_configs(name):
     assert isinstance(train, TrainCfg)
     rsl = to_rsl_rl(train, 4)
     assert rsl["actor"]["class_name"] == "loco_warp.models:TokenModel"
-    assert rsl["algorithm"]["class_name"] == "loco_warp.models:SharedTrunkPPO"  # the paper's shared trunk
+    assert rsl["algorithm"]["class_name"] == "loco_warp.algorithms:SharedTrunkPPO"  # the paper's shared trunk
     assert spec.make_env_cfg() is not spec.make_env_cfg()  # factories give fresh objects
     env = make_env(name, 4)
     for _ in range(5):

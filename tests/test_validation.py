@@ -12,8 +12,8 @@ from argparse import Namespace
 
 import pytest
 
-from loco_warp.cli import UserError
 from loco_warp.config import EnvCfg
+from loco_warp.errors import UserError
 from loco_warp.registry import list_tasks
 from loco_warp.runner import build_configs
 from loco_warp.train_cfg import TrainCfg
@@ -54,7 +54,7 @@ def test_valid_edge_values_pass():
     ("env.rewards.bogus=3", ["env.rewards.bogus", "RewardTerm", "3"]),  # a new dict entry of the wrong kind
     ("train.model.bogus=3", ["unknown config field 'train.model.bogus'"]),
     ("train.model.scan.experimental.bogus=3", ["unknown config field 'train.model.scan.experimental.bogus'"]),
-    ("train.policy_kwargs.bogus=3", ["train.policy_kwargs.bogus", "d_model"]),  # the deprecated alias
+    ("train.policy_kwargs.d_model=64", ["unknown config field 'train.policy_kwargs.d_model'"]),  # gone: train.model
     ("env.rewards.nosuch.weight=2", ["unknown config field 'env.rewards.nosuch.weight'"]),  # missing dict key
 ])
 def test_unknown_fields(assignment, needles):
@@ -127,7 +127,6 @@ def test_wrong_types(assignment, needles):
     ("train.model.scan.experimental.state_split=3", ["train.model.scan.experimental.state_split", "1, 2, 4", "3"]),
     ("train.model.scan.experimental.max_registers=300",
      ["train.model.scan.experimental.max_registers", "in [32, 255]", "300"]),
-    ("train.policy_kwargs.scan_reduce=warp", ["train.model.scan.experimental.reduce", "'warp'"]),  # alias
 ])
 def test_out_of_range_values(assignment, needles):
     msg = fails(assignment)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from .actor_critic import DepthTokenizer, TokenModel
 from .distributions import TanhGaussianDistribution
-from .shared import LocoPPO, SharedTrunkPPO, SharedValueHead
+from .shared import SharedValueHead
 
 POLICIES: dict[str, dict] = {
     "mamba": {"backbone": "mamba"},
@@ -35,8 +35,9 @@ def model_cfgs(policy: str, shared_trunk: bool = True, init_noise_std: float = 0
     """rsl-rl ``actor`` and ``critic`` config dicts for ``policy`` and the algorithm class to train them.
 
     ``shared_trunk`` (the paper's model): the critic is a value head on the actor's trunk, trained by
-    :class:`SharedTrunkPPO`. Otherwise the critic is a second, separate TokenModel (same structure, scalar
-    output) and :class:`LocoPPO` (rsl-rl's PPO with a bounded adaptive rate) trains both.
+    :class:`~loco_warp.algorithms.SharedTrunkPPO`. Otherwise the critic is a second, separate TokenModel (same
+    structure, scalar output) and :class:`~loco_warp.algorithms.LocoPPO` (rsl-rl's PPO with a bounded adaptive
+    rate) trains both.
     """
     if policy not in POLICIES:
         raise KeyError(f"unknown policy '{policy}'; available: {', '.join(POLICIES)}")
@@ -44,9 +45,8 @@ def model_cfgs(policy: str, shared_trunk: bool = True, init_noise_std: float = 0
     actor = {**base, "distribution_cfg": {**_DIST, "init_std": init_noise_std}}
     if shared_trunk:
         critic = {**base, "class_name": "loco_warp.models:SharedValueHead"}
-        return actor, critic, "loco_warp.models:SharedTrunkPPO"
-    return actor, dict(base), "loco_warp.models:LocoPPO"
+        return actor, critic, "loco_warp.algorithms:SharedTrunkPPO"
+    return actor, dict(base), "loco_warp.algorithms:LocoPPO"
 
 
-__all__ = ["POLICIES", "DepthTokenizer", "LocoPPO", "SharedTrunkPPO", "SharedValueHead", "TanhGaussianDistribution",
-           "TokenModel", "model_cfgs"]
+__all__ = ["POLICIES", "DepthTokenizer", "SharedValueHead", "TanhGaussianDistribution", "TokenModel", "model_cfgs"]

@@ -7,12 +7,8 @@ model is split the same way:
   plus the policy head and the tanh-Gaussian);
 * the critic is a :class:`SharedValueHead`: only the value MLP, reading the actor's h_t. It owns no trunk
   parameters (none appears twice in the optimizer or in a checkpoint) and stores no recurrent state;
-* :class:`SharedTrunkPPO` (``algorithm.class_name="loco_warp.models:SharedTrunkPPO"``) is rsl-rl's PPO that
-  attaches the value head to the actor before the optimizer is built.
-
-Both algorithms plug into rsl-rl through its construction hooks, not by changing its objects: the runner builds
-the algorithm with the configured class's ``construct_algorithm`` (:meth:`LocoPPO.construct_algorithm` picks
-the rollout storage class), and the learning-rate bounds are an optimizer step pre-hook.
+* :class:`~loco_warp.algorithms.SharedTrunkPPO` (``algorithm.class_name="loco_warp.algorithms:SharedTrunkPPO"``)
+  is rsl-rl's PPO that attaches the value head to the actor before the optimizer is built.
 
 PPO calls ``actor(obs, ...)`` and then ``critic(obs, ...)`` on the same observations, in the rollout and in
 every mini-batch; the critic then reuses the features the actor just computed, so the trunk runs once per
@@ -23,18 +19,10 @@ itself from the actor's carried state, without advancing it.
 
 from __future__ import annotations
 
-import math
-
-import torch
 import torch.nn as nn
-from rsl_rl.algorithms import PPO
-from rsl_rl.extensions import resolve_rnd_config, resolve_symmetry_config
-from rsl_rl.storage import RolloutStorage
-from rsl_rl.utils import resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
 from .actor_critic import ACTIVATIONS, TokenModel, _mlp, select_groups
-from .storage import PackedRolloutStorage
 
 
 class SharedValueHead(nn.Module):
@@ -73,7 +61,8 @@ class SharedValueHead(nn.Module):
     @property
     def actor(self) -> TokenModel:
         if not self._trunk:
-            raise RuntimeError("SharedValueHead has no trunk: use algorithm class SharedTrunkPPO (or call attach)")
+            raise RuntimeError("SharedValueHead has no trunk: use algorithm class loco_warp.algorithms:SharedTrunkPPO "
+                               "(or call attach)")
         return self._trunk[0]
 
     def forward(self, obs: TensorDict, masks=None, hidden_state=None, stochastic_output: bool = False):
@@ -100,144 +89,3 @@ class SharedValueHead(nn.Module):
 
     def update_normalization(self, obs) -> None:
         pass
-
-
-def _learned_std(dist) -> float | None:
-    """Mean std of an rsl-rl Gaussian's learned parameter (before any forward pass), None for other outputs."""
-    if getattr(dist, "std_type", None) == "log":
-        return float(dist.log_std_param.detach().exp().mean())
-    if hasattr(dist, "std_param"):
-        return float(dist.std_param.detach().mean())
-    return None
-
-
-class LocoPPO(PPO):
-    """rsl-rl PPO whose learning rate stays in ``[min_learning_rate, max_learning_rate]``, with packed recurrent
-    mini-batches and an action-noise ceiling.
-
-    * Learning-rate bounds: rsl-rl's adaptive (KL) schedule multiplies the rate by 1.5 per mini-batch up to its
-      own 1e-2, i.e. to the cap within one iteration; an optimizer step pre-hook (:meth:`bound_learning_rate`)
-      clamps the rate rsl-rl just wrote before each step uses it, so the optimizer and the logged
-      ``Optimizer/learning_rate`` never leave the bounds (docs/design.md#ppo-learning-rate).
-    * ``packed_trajectories``: recurrent mini-batches as whole env rows with the episode starts marked
-      (:class:`~loco_warp.models.storage.PackedRolloutStorage`, chosen by :meth:`storage_class` when
-      :meth:`construct_algorithm` builds the storage), not rsl-rl's padded trajectory pieces.
-    * ``noise_std_final`` / ``noise_std_iterations``: :meth:`anneal_noise` (docs/design.md#action-noise-ceiling).
-    """
-
-    def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
-                 packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
-                 **kwargs) -> None:
-        want = self.storage_class(actor, packed_trajectories)
-        if isinstance(storage, PackedRolloutStorage) != (want is PackedRolloutStorage):
-            raise TypeError(f"{type(self).__name__}(packed_trajectories={packed_trajectories}) needs a "
-                            f"{want.__name__} for this actor, got a {type(storage).__name__} (build it with "
-                            f"{type(self).__name__}.storage_class)")
-        self.min_learning_rate, self.max_learning_rate = float(min_learning_rate), float(max_learning_rate)
-        # Exploration-noise ceiling (off when noise_std_final is 0): see anneal_noise().
-        self.noise_std_final, self.noise_std_iterations = float(noise_std_final), int(noise_std_iterations)
-        self.noise_iteration = 0  # updates done; the runner sets it from a checkpoint's iteration on resume
-        self._noise_std_init = _learned_std(getattr(actor, "distribution", None))
-        super().__init__(actor, critic, storage, **kwargs)
-        self.optimizer.register_step_pre_hook(lambda optimizer, args, kwargs: self.bound_learning_rate())
-        self.bound_learning_rate()
-
-    @staticmethod
-    def storage_class(actor, packed_trajectories: bool = True) -> type[RolloutStorage]:
-        """The rollout storage for ``actor``: :class:`PackedRolloutStorage` for a recurrent TokenModel with
-        ``packed_trajectories`` (only TokenModel actors, and the critics beside them, read the episode starts),
-        else rsl-rl's ``RolloutStorage``. Both take ``RolloutStorage``'s constructor arguments."""
-        if packed_trajectories and getattr(actor, "is_recurrent", False) and isinstance(actor, TokenModel):
-            return PackedRolloutStorage
-        return RolloutStorage
-
-    @staticmethod
-    def construct_algorithm(obs: TensorDict, env, cfg: dict, device: str) -> PPO:
-        """rsl-rl's ``PPO.construct_algorithm`` (the hook ``OnPolicyRunner`` builds the algorithm with): the same
-        steps in the same order (actor, critic, storage, algorithm, compile), with the storage of
-        :meth:`storage_class` for the configured ``packed_trajectories``."""
-        alg_class, alg_cfg = resolve_class(cfg["algorithm"])
-        actor_class, actor_cfg = resolve_class(cfg["actor"])
-        critic_class, critic_cfg = resolve_class(cfg["critic"])
-        default_sets = ["actor", "critic"]
-        if alg_cfg.get("rnd_cfg") is not None:
-            default_sets.append("rnd_state")
-        cfg["obs_groups"] = resolve_obs_groups(obs, cfg["obs_groups"], default_sets)
-        alg_cfg = resolve_rnd_config(alg_cfg, obs, cfg["obs_groups"], env)
-        alg_cfg = resolve_symmetry_config(alg_cfg, env)
-        actor = actor_class(obs, cfg["obs_groups"], "actor", env.num_actions, **actor_cfg).to(device)
-        print(f"Actor Model: {actor}")
-        critic = critic_class(obs, cfg["obs_groups"], "critic", 1, **critic_cfg).to(device)
-        print(f"Critic Model: {critic}")
-        storage_class = alg_class.storage_class(actor, alg_cfg.get("packed_trajectories", True))
-        storage = storage_class("rl", env.num_envs, cfg["num_steps_per_env"], obs, [env.num_actions], device)
-        alg = alg_class(actor, critic, storage, device=device, **alg_cfg, multi_gpu_cfg=cfg["multi_gpu"])
-        alg.compile(cfg.get("torch_compile_mode"))
-        return alg
-
-    def bound_learning_rate(self) -> None:
-        """Clamp the rate (rsl-rl's ``learning_rate`` and every parameter group's) to ``[min_learning_rate,
-        max_learning_rate]``. Runs before every optimizer step (a step pre-hook), after construction and after
-        :meth:`load`."""
-        lr = min(self.max_learning_rate, max(self.min_learning_rate, float(self.learning_rate)))
-        self.learning_rate = lr
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
-
-    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
-        """rsl-rl's ``load``; a resumed optimizer's rate is then bounded like every other."""
-        load_iteration = super().load(loaded_dict, load_cfg, strict)
-        self.bound_learning_rate()
-        return load_iteration
-
-    def update(self):
-        self._zero_missing_start_states()
-        out = super().update()
-        self.noise_iteration += 1
-        self.anneal_noise()
-        return out
-
-    def _zero_missing_start_states(self) -> None:
-        """Give the storage zero start states where a recurrent model had none to store: a model's state is None
-        until its first step, so a 1-step rollout (``num_steps_per_env=1``) of a fresh run stores none, and the
-        recurrent mini-batches would hand the model None. The rollout started from zeros; so does the update."""
-        st = self.storage
-        steps = 1 if isinstance(st, PackedRolloutStorage) else st.num_transitions_per_env
-        for attr, model in (("saved_hidden_state_a", self._raw_actor), ("saved_hidden_state_c", self._raw_critic)):
-            zero_state = getattr(getattr(model, "backbone", None), "zero_state", None)
-            if getattr(st, attr) is not None or not getattr(model, "is_recurrent", False) or zero_state is None:
-                continue
-            setattr(st, attr, [torch.zeros(steps, *z.shape, dtype=z.dtype, device=z.device)
-                               for z in zero_state(st.num_envs, st.device)])
-
-    def noise_std_ceiling(self, iteration: int) -> float | None:
-        """Upper bound of the action noise's std after ``iteration`` updates: log-linear from the initial std to
-        ``noise_std_final`` over ``noise_std_iterations``, then constant; None when annealing is off."""
-        if self.noise_std_final <= 0.0 or self._noise_std_init is None:
-            return None
-        frac = min(1.0, iteration / max(1, self.noise_std_iterations))
-        return self._noise_std_init * (self.noise_std_final / self._noise_std_init) ** frac
-
-    @torch.no_grad()
-    def anneal_noise(self) -> None:
-        """Clamp the learned std to :meth:`noise_std_ceiling` (it may still learn to go lower): left to the
-        learning alone the std does not shrink, and the behaviour stays in the sampled actions instead of the mean
-        (docs/design.md#action-noise-ceiling)."""
-        bound = self.noise_std_ceiling(self.noise_iteration)
-        dist = getattr(self.actor, "distribution", None)
-        if bound is None or dist is None:
-            return
-        if getattr(dist, "std_type", None) == "log":
-            dist.log_std_param.clamp_(max=math.log(bound))
-        elif hasattr(dist, "std_param"):
-            dist.std_param.clamp_(max=bound)
-
-
-class SharedTrunkPPO(LocoPPO):
-    """rsl-rl PPO for a :class:`TokenModel` actor and a :class:`SharedValueHead` critic (one trunk)."""
-
-    def __init__(self, actor, critic, storage, **kwargs) -> None:
-        if not isinstance(critic, SharedValueHead):
-            raise TypeError("SharedTrunkPPO needs critic class loco_warp.models:SharedValueHead")
-        critic.attach(actor)  # before PPO builds the optimizer: trunk parameters come once, from the actor
-        super().__init__(actor, critic, storage, **kwargs)

@@ -12,7 +12,7 @@ Same samples, same log-probs and values (tests/test_shared_trunk.py), no padding
 Only the rollout's first hidden state is read, so only that one is stored (rsl-rl keeps one per step: the
 memory figures are in docs/benchmarking.md#where-does-the-updates-time-go).
 
-:meth:`loco_warp.models.LocoPPO.construct_algorithm` builds it in place of rsl-rl's storage (same constructor
+:meth:`loco_warp.algorithms.LocoPPO.construct_algorithm` builds it in place of rsl-rl's storage (same constructor
 arguments) for recurrent TokenModel actors with ``train.ppo.packed_trajectories``.
 """
 

@@ -14,8 +14,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
 EIATTR_REGCOUNT, EIATTR_FRAME_SIZE = 0x2F, 0x11
 
 

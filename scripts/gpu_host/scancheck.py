@@ -1,13 +1,12 @@
 """CUDA scan kernels against the float64 reference, without pytest (the GPU host has none):
 the checks of tests/test_models.py::test_cuda_warp_scan_matches_reference, every impl x shape x fast_math.
-Run from the repository root: python scripts/gpu_host/scancheck.py [IMPL ...] (default: every CUDA_SCANS entry);
-exit status 1 when any check fails or an IMPL is unknown."""
+Run from the repository root with it on PYTHONPATH (scripts/gpu_host/env.sh sets it; the check imports
+tests/test_models.py): python scripts/gpu_host/scancheck.py [IMPL ...] (default: every CUDA_SCANS entry); exit
+status 1 when any check fails or an IMPL is unknown."""
 
-import os
 import sys
 import types
 
-sys.path.insert(0, os.getcwd())
 try:
     import pytest  # noqa: F401
 except ImportError:  # the test module only needs pytest's decorators at import time
