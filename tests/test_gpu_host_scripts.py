@@ -62,12 +62,17 @@ def test_snapshot_refuses_a_bank_not_in_head(repo: Path):
     assert (repo / ".gpusrc" / "stale.txt").exists()  # nothing was touched
 
 
-def test_snapshot_warns_over_the_carry_limit(repo: Path):
+def _commit_big_bank(repo: Path) -> None:
+    """Commit 70 MiB of tracked banks (a sparse file) into ``repo``."""
     big = repo / "pretrained" / "t" / "mamba" / "model_10.pt"
     with open(big, "wb") as f:
-        f.truncate(70 * 1024 * 1024)  # sparse: 70 MiB of tracked banks
+        f.truncate(70 * 1024 * 1024)
     _git(repo, "add", ".")
     _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "big")
+
+
+def test_snapshot_warns_over_the_carry_limit(repo: Path):
+    _commit_big_bank(repo)
     r = _snapshot(repo)
     assert r.returncode == 0, r.stderr
     assert "over the 64 MiB carry limit" in r.stdout
@@ -75,11 +80,7 @@ def test_snapshot_warns_over_the_carry_limit(repo: Path):
 
 
 def test_snapshot_carry_limit_is_a_parameter(repo: Path):
-    big = repo / "pretrained" / "t" / "mamba" / "model_10.pt"
-    with open(big, "wb") as f:
-        f.truncate(70 * 1024 * 1024)  # sparse: 70 MiB of tracked banks
-    _git(repo, "add", ".")
-    _git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "big")
+    _commit_big_bank(repo)
     r = _snapshot(repo, env={"CARRY_LIMIT_MIB": "200"})
     assert r.returncode == 0, r.stderr
     assert "carry limit" not in r.stdout
