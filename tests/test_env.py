@@ -71,6 +71,12 @@ def test_obstacle_layouts_vary_and_follow_density(env):
     assert not torch.allclose(xf0[:, :, :2], xf1[:, :, :2])  # differ across resets
     active = xf1[..., 2] > -1.0
     assert (active.sum(dim=1) == round(env.obstacle_density * k)).all()
+    # Halfway through the ramp the default curriculum term gives the linear mid-point, exactly.
+    oc = env.cfg.obstacles
+    env.common_step_counter = (oc.density_ramp_iterations // 2) * env.cfg.steps_per_iteration
+    env._reset_envs(torch.ones(4, dtype=torch.bool))
+    frac = (oc.density_ramp_iterations // 2) / oc.density_ramp_iterations
+    assert env.obstacle_density == oc.density[0] + (oc.density[1] - oc.density[0]) * frac
     # Later in training the curriculum raises the density.
     env.common_step_counter = 10 * env.cfg.obstacles.density_ramp_iterations * env.cfg.steps_per_iteration
     env._reset_envs(torch.ones(4, dtype=torch.bool))
