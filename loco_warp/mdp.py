@@ -106,6 +106,12 @@ def lateral_velocity(env) -> torch.Tensor:
     return env.base_lin_vel_world[:, 1] ** 2
 
 
+def obstacle_contact(env) -> torch.Tensor:
+    """1 on control steps whose robot-obstacle contact force exceeds ``terminations.collision_force`` [N] (the
+    ``collisions_force`` count's steps; give it a negative weight)."""
+    return (env.obstacle_force > env.cfg.terminations.collision_force).float()
+
+
 def _term(func, weight, **params):
     from .config import RewardTerm
 

@@ -102,3 +102,9 @@ def test_env_reward_path_sums_the_preset_terms(env, monkeypatch):
     assert torch.allclose(r, torch.tensor([1.0, 0.5, 0.0, -0.2]) - 0.005 * energy + 0.1, atol=1e-5)
     assert torch.allclose(env.episode_sums["alive"], torch.full((4,), 0.1))
     env._reset_envs(torch.ones(4, dtype=torch.bool))
+
+
+def test_obstacle_contact_counts_steps_above_the_collision_force():
+    env = SimpleNamespace(obstacle_force=torch.tensor([0.0, 0.5, 1.5, 40.0]),
+                          cfg=SimpleNamespace(terminations=SimpleNamespace(collision_force=1.0)))
+    assert mdp.obstacle_contact(env).tolist() == [0.0, 0.0, 1.0, 1.0]

@@ -94,6 +94,9 @@ def test_task_is_registered_with_the_papers_time_base_and_endings(env):
     assert fall["min_base_height"] == 0.2 and math.isclose(math.cos(fall["max_tilt"]), 0.6)
     assert env.cfg.obstacles.density == (1.0, 1.0), "full density from the first iteration"
     assert env.cfg.proprio == "paper" and env.get_observations()["proprio"].shape == (4, 93)
+    weights = {name: t.weight for name, t in env.reward_terms.items()}
+    assert weights == {"forward_velocity": 1.0, "energy": -0.005, "alive": 0.1, "failure": -20.0,
+                       "obstacle_contact": 0.0}, "the learnable reward; the contact shaping term is off"
 
 
 def test_spawn_within_one_metre_and_distance_from_the_spawn(env):
