@@ -45,11 +45,12 @@ class LocoPPO(PPO):
       (:class:`~loco_warp.models.storage.PackedRolloutStorage`, chosen by :meth:`storage_class` when
       :meth:`construct_algorithm` builds the storage), not rsl-rl's padded trajectory pieces.
     * ``noise_std_final`` / ``noise_std_iterations``: :meth:`anneal_noise` (docs/design.md#action-noise-ceiling).
+    * ``noise_std_restart``: :meth:`restart_noise`, called by the runner when it resumes a run.
     """
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
                  packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
-                 **kwargs) -> None:
+                 noise_std_restart: float = 0.0, **kwargs) -> None:
         want = self.storage_class(actor, packed_trajectories)
         if isinstance(storage, PackedRolloutStorage) != (want is PackedRolloutStorage):
             raise TypeError(f"{type(self).__name__}(packed_trajectories={packed_trajectories}) needs a "
@@ -59,6 +60,7 @@ class LocoPPO(PPO):
         # Exploration-noise ceiling (off when noise_std_final is 0): see anneal_noise().
         self.noise_std_final, self.noise_std_iterations = float(noise_std_final), int(noise_std_iterations)
         self.noise_iteration = 0  # updates done; the runner sets it from a checkpoint's iteration on resume
+        self.noise_std_restart = float(noise_std_restart)
         self._noise_std_init = _learned_std(getattr(actor, "distribution", None))
         super().__init__(actor, critic, storage, **kwargs)
         self.optimizer.register_step_pre_hook(lambda optimizer, args, kwargs: self.bound_learning_rate())
@@ -139,6 +141,23 @@ class LocoPPO(PPO):
             return None
         frac = min(1.0, iteration / max(1, self.noise_std_iterations))
         return self._noise_std_init * (self.noise_std_final / self._noise_std_init) ** frac
+
+    @torch.no_grad()
+    def restart_noise(self) -> bool:
+        """With ``noise_std_restart`` > 0: set the learned std to it (every action dimension) and run the ceiling's
+        schedule again from it, down to ``noise_std_final`` over the next ``noise_std_iterations`` updates, i.e. a
+        new exploration phase for a resumed run whose std sits at the ceiling. Returns whether it did anything
+        (off at 0, or for an actor without a learned std)."""
+        dist = getattr(self.actor, "distribution", None)
+        if self.noise_std_restart <= 0.0 or _learned_std(dist) is None:
+            return False
+        if getattr(dist, "std_type", None) == "log":
+            dist.log_std_param.fill_(math.log(self.noise_std_restart))
+        else:
+            dist.std_param.fill_(self.noise_std_restart)
+        self._noise_std_init = self.noise_std_restart
+        self.noise_iteration = 0
+        return True
 
     @torch.no_grad()
     def anneal_noise(self) -> None:

@@ -155,8 +155,10 @@ class LocoRunner(OnPolicyRunner):
             raise UserError(f"checkpoint '{path}' does not fit this model ({str(e).splitlines()[0]})") from None
         if load_iteration:
             self.current_learning_iteration = ckpt["iter"]
-            if hasattr(self.alg, "noise_iteration"):  # the noise ceiling continues where the run was
+            if hasattr(self.alg, "noise_iteration"):  # the noise ceiling continues where the run was ...
                 self.alg.noise_iteration = ckpt["iter"] + 1
+            if hasattr(self.alg, "restart_noise") and self.alg.restart_noise():  # ... unless it is restarted
+                print(f"action noise restarted at std {self.alg.noise_std_restart:g} (train.ppo.noise_std_restart)")
         infos = ckpt.get("infos") if isinstance(ckpt.get("infos"), dict) else {}
         if load_iteration and isinstance(infos.get("wall_clock_s"), (int, float)):
             self.wall_clock_offset = float(infos["wall_clock_s"])  # a resumed run's clock goes on

@@ -196,6 +196,10 @@ class PPOCfg:
     it does not shrink: docs/design.md#action-noise-ceiling)."""
     noise_std_iterations: int = 250
     """Updates over which the noise ceiling falls to ``noise_std_final``."""
+    noise_std_restart: float = 0.0
+    """When a run resumes from a checkpoint: set the learned std to this value and let the ceiling fall from it to
+    ``noise_std_final`` again over ``noise_std_iterations`` updates (a new exploration phase). 0 = off: the resumed
+    run keeps the checkpoint's std and the ceiling's schedule goes on where it was."""
 
 
 @dataclass(kw_only=True)
@@ -295,6 +299,7 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
             "packed_trajectories": p.packed_trajectories,
             "noise_std_final": p.noise_std_final,
             "noise_std_iterations": p.noise_std_iterations,
+            "noise_std_restart": p.noise_std_restart,
         },
         "actor": actor,
         "critic": critic,

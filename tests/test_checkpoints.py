@@ -417,3 +417,25 @@ def test_noise_ceiling_continues_where_a_resumed_run_stopped(tmp_path):
     for path, k in ((os.path.join(run, "model_1.pt"), 2), (os.path.join(one_run(tmp_path / "logs2"), "model_2.pt"), 3)):
         std = read_checkpoint(path)["actor_state_dict"]["distribution.log_std_param"].exp()
         assert (std <= ceiling(k) * (1 + 1e-5)).all() and std.max() > ceiling(k + 1), (k, std)
+
+
+def test_noise_restart_sets_the_std_and_runs_the_ceiling_again(tmp_path):
+    """train.ppo.noise_std_restart: a resumed run starts from that std, its ceiling falls from it again (update 1 of
+    the new schedule), and the log says so; without the flag the std stays the checkpoint's (test above)."""
+    root = tmp_path / "logs"
+    noise = ["train.ppo.noise_std_final=0.1", "train.ppo.noise_std_iterations=4", "train.init_noise_std=0.8",
+             "train.ppo.entropy_coef=0.1"]
+    r = train(*SMALL, *noise, "--max_iterations", "5", "--log_root", str(root))
+    assert r.returncode == 0, r.stderr[-3000:]
+    run = one_run(root)
+    state = read_checkpoint(os.path.join(run, "model_4.pt"))["actor_state_dict"]
+    std_before = state["distribution.log_std_param"].exp()
+    assert (std_before <= 0.1 * (1 + 1e-5)).all(), std_before  # at the final ceiling
+    r = train(*SMALL, *noise, "train.ppo.noise_std_restart=0.5", "--max_iterations", "1", "--log_root",
+              str(tmp_path / "logs2"), "--checkpoint", os.path.join(run, "model_4.pt"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "action noise restarted at std 0.5" in r.stdout
+    ceiling = lambda k: 0.5 * (0.1 / 0.5) ** (k / 4)
+    std = read_checkpoint(os.path.join(one_run(tmp_path / "logs2"), "model_5.pt"))["actor_state_dict"][
+        "distribution.log_std_param"].exp()
+    assert (std <= ceiling(1) * (1 + 1e-5)).all() and std.min() > ceiling(2), std
