@@ -47,7 +47,22 @@ class CameraCfg:
     height: int = 64
     """Image height [px]."""
     max_range: float = 3.0
-    """Depth is clipped to this range and divided by it, so observations lie in [0, 1] [m]."""
+    """Depth is clipped to ``[min_range, max_range]`` and encoded into [0, 1] (``encoding``); rays that hit nothing
+    read max range [m]."""
+    min_range: float = 0.0
+    """Depth below this reads this [m] (the reference camera's near clip, 0.3 m)."""
+    encoding: str = "linear"
+    """Depth to observation: "linear", ``d / max_range``; "log_sqrt", the reference code's
+    ``sqrt(log(d + 1))`` rescaled so that ``min_range`` reads 0 and ``max_range`` 1 (finer steps near the robot)."""
+    pos: tuple[float, float, float] | None = None
+    """Camera position in the base frame [m]; None: the robot's ``RobotCfg.camera_pos``."""
+    pitch_deg: float | None = None
+    """Downward pitch of the camera [deg]; None: the robot's ``RobotCfg.camera_pitch_deg``."""
+    vfov_deg: float | None = None
+    """Vertical field of view [deg]; None: the robot's ``RobotCfg.camera_vfov_deg``."""
+    hfov_deg: float | None = None
+    """Horizontal field of view [deg]; None: as wide as square pixels make it (``vfov_deg`` on a square image).
+    The reference's 64 x 64 image has 60 deg vertically and an aspect of 1.6 in its projection, 85.5 deg across."""
     stack: int = 4
     """Number of most recent frames stacked along the channel axis."""
     salt_min: int = 3

@@ -16,6 +16,7 @@ by name (:func:`observation_groups`). Everything is batched over envs (torch) an
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 from tensordict import TensorDict
@@ -84,8 +85,22 @@ def base_displacement_rate(env) -> torch.Tensor:
     return rotate_yaw_inverse(yaw, pos - prev) / env.control_dt
 
 
-def depth_image(env, max_range: float) -> torch.Tensor:
-    """Forward depth of the egocentric camera / ``max_range``, ``[N, H, W]`` in [0, 1]: rendered when
+def encode_depth(depth: torch.Tensor, max_range: float, min_range: float = 0.0,
+                 encoding: str = "linear") -> torch.Tensor:
+    """Depth [m] clipped to ``[min_range, max_range]``, then into [0, 1]: "linear" ``d / max_range``; "log_sqrt"
+    the reference code's ``sqrt(log(d + 1))``, rescaled so that ``min_range`` reads 0 and ``max_range`` 1 (its
+    own affine ``(f - 1.25) / 0.425`` is left to the network's first layer)."""
+    d = depth.clamp(min_range, max_range)
+    if encoding == "linear":
+        return d / max_range
+    if encoding == "log_sqrt":
+        lo, hi = math.sqrt(math.log1p(min_range)), math.sqrt(math.log1p(max_range))
+        return ((torch.log1p(d).sqrt() - lo) / (hi - lo)).clamp(0.0, 1.0)  # float32 rounding at the ends
+    raise ValueError(f"unknown depth encoding '{encoding}'; available: linear, log_sqrt")
+
+
+def depth_image(env, max_range: float, min_range: float = 0.0, encoding: str = "linear") -> torch.Tensor:
+    """Forward depth of the egocentric camera, ``[N, H, W]`` in [0, 1] (:func:`encode_depth`): rendered when
     ``EnvCfg.camera.enabled``, else the sensor buffer as it is (max range). Injected depth faults
     (:meth:`~loco_warp.faults.FaultInjector.poison_depth`) apply here; invalid pixels (NaN, +-Inf) read max range,
     like pixels whose ray hit nothing, and frames holding any are counted in ``env.depth_faults_total``."""
@@ -94,7 +109,7 @@ def depth_image(env, max_range: float) -> torch.Tensor:
     # A frame's sum is non-finite iff it holds an invalid pixel (depths are bounded): one reduction, cheaper than
     # isfinite per pixel.
     env.depth_faults_total += (~torch.isfinite(depth.sum(dim=(1, 2)))).sum()
-    return torch.nan_to_num(depth, max_range, max_range, max_range).clamp(0.0, max_range) / max_range
+    return encode_depth(torch.nan_to_num(depth, max_range, max_range, max_range), max_range, min_range, encoding)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -147,7 +162,8 @@ PROPRIO_SETS = {"base": base_proprio, "paper": paper_proprio}
 
 def depth_group(cc: CameraCfg) -> ObservationGroup:
     """The ``stack`` most recent depth images ``[N, stack, H, W]``, each with the salt noise of ``cc``."""
-    term = ObservationTerm(func=depth_image, params={"max_range": cc.max_range}, noise=salt_noise,
+    term = ObservationTerm(func=depth_image, noise=salt_noise,
+                           params={"max_range": cc.max_range, "min_range": cc.min_range, "encoding": cc.encoding},
                            noise_params={"min_pixels": cc.salt_min, "max_pixels": cc.salt_max}, nan_to_zero=False)
     return ObservationGroup(terms={"depth": term}, history_length=cc.stack, flatten_history=False)
 

@@ -3,6 +3,7 @@ the runner, a run's ``config.json``, and a trained policy loaded back (the scrip
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -11,7 +12,7 @@ from typing import Any
 
 from .checkpoints import find_checkpoint, run_checkpoint, run_config_of
 from .cli import apply_override, get_task_or_fail, warp_compile_count, warp_compile_report
-from .config import to_dict
+from .config import CameraCfg, to_dict
 from .errors import UserError
 
 
@@ -277,6 +278,29 @@ def find_trained_policy(args, task_name: str, train_cfg):
     return path, ckpt, run_cfg
 
 
+def restore_camera(env_cfg, run_cfg: dict | None, path: str) -> None:
+    """The camera a checkpoint's policy was trained with replaces the task's (a policy is tied to its sensor): each
+    :class:`~loco_warp.config.CameraCfg` field but ``enabled`` takes its value from the ``env.camera`` of the run
+    config beside the checkpoint, and a field that config lacks (a run from before the field existed) takes the
+    field's default, which is what such a run rendered with. Prints a note naming the fields that changed; nothing
+    happens for a checkpoint without a saved camera."""
+    saved = ((run_cfg or {}).get("env") or {}).get("camera")
+    if not isinstance(saved, dict):
+        return
+    cc, default = env_cfg.camera, CameraCfg()
+    changed = []
+    for f in dataclasses.fields(CameraCfg):
+        if f.name == "enabled":
+            continue
+        value = saved.get(f.name, getattr(default, f.name))
+        value = tuple(value) if isinstance(value, list) else value
+        if value != getattr(cc, f.name):
+            changed.append(f"{f.name} {value!r} (task: {getattr(cc, f.name)!r})")
+            setattr(cc, f.name, value)
+    if changed:
+        print(f"note: the camera of the run beside '{path}' replaces the task's: {', '.join(changed)}")
+
+
 @dataclass
 class TrainedPolicy:
     """What :func:`load_trained_policy` returns."""
@@ -302,10 +326,11 @@ class TrainedPolicy:
 def load_trained_policy(args) -> TrainedPolicy:
     """A trained policy ready to roll out (play.py, evaluate.py): the play configs of ``args``
     (:func:`build_configs`), the checkpoint it names with the policy settings saved beside it
-    (:func:`find_trained_policy`), the env (checked to give the observations the policy was trained on) and a
-    runner without a run folder holding the checkpoint's weights."""
+    (:func:`find_trained_policy`) and its camera (:func:`restore_camera`), the env (checked to give the
+    observations the policy was trained on) and a runner without a run folder holding the checkpoint's weights."""
     spec, env_cfg, train_cfg = build_configs(args, play=True)
     path, ckpt, run_cfg = find_trained_policy(args, spec.name, train_cfg)
+    restore_camera(env_cfg, run_cfg, path)
     env = make_env(env_cfg)
     check_obs_compatible(path, run_cfg, env)
     runner, _ = make_runner(env, train_cfg, log_dir=None)

@@ -17,7 +17,7 @@ import torch
 import warp as wp
 from newton.sensors import SensorCamera, SensorContact
 
-from .config import EnvCfg
+from .config import CameraCfg, EnvCfg
 from .robot import RobotCfg
 from .terrain import Terrain
 
@@ -75,12 +75,26 @@ def _torque_sq_accumulate_kernel(
         out[w] = out[w] + acc * dt
 
 
-def camera_mount_transform(robot: RobotCfg) -> wp.transform:
-    """Base-frame pose of the camera: looks along base +x (camera -Z), up is base +z, pitched down."""
+def camera_mount_transform(robot: RobotCfg, cc: CameraCfg | None = None) -> wp.transform:
+    """Base-frame pose of the camera: looks along base +x (camera -Z), up is base +z, pitched down; position and
+    pitch from ``cc`` where it sets them, else the robot's mount."""
+    pos = robot.camera_pos if cc is None or cc.pos is None else cc.pos
+    pitch = robot.camera_pitch_deg if cc is None or cc.pitch_deg is None else cc.pitch_deg
     # Columns are the camera axes expressed in the base frame: X_c = -y_b, Y_c = +z_b, Z_c = -x_b.
     q_align = wp.quat_from_matrix(wp.mat33(0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0))
-    q_pitch = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.radians(robot.camera_pitch_deg))
-    return wp.transform(wp.vec3(*robot.camera_pos), wp.mul(q_pitch, q_align))
+    q_pitch = wp.quat_from_axis_angle(wp.vec3(0.0, 1.0, 0.0), math.radians(pitch))
+    return wp.transform(wp.vec3(*pos), wp.mul(q_pitch, q_align))
+
+
+def camera_rays(robot: RobotCfg, cc: CameraCfg, device) -> wp.array:
+    """Camera-space pinhole rays of a ``cc.width`` x ``cc.height`` image: the vertical field of view of ``cc``
+    (else the robot's); with ``cc.hfov_deg`` the horizontal one too (non-square pixels, Newton's aperture form)."""
+    vfov = math.radians(robot.camera_vfov_deg if cc.vfov_deg is None else cc.vfov_deg)
+    if cc.hfov_deg is None:
+        return SensorCamera.compute_camera_rays_pinhole(cc.width, cc.height, fov=vfov, device=device)
+    return SensorCamera.compute_camera_rays_pinhole(
+        cc.width, cc.height, focal_length=1.0, vertical_aperture=2.0 * math.tan(0.5 * vfov),
+        horizontal_aperture=2.0 * math.tan(0.5 * math.radians(cc.hfov_deg)), device=device)
 
 
 class Simulation:
@@ -273,16 +287,14 @@ class Simulation:
         self.camera = None
         if cc.enabled:
             self.camera = SensorCamera(model, load_textures=False)
-            self.camera_rays = SensorCamera.compute_camera_rays_pinhole(
-                cc.width, cc.height, fov=math.radians(robot.camera_vfov_deg), device=device
-            )
+            self.camera_rays = camera_rays(robot, cc, device)
             self._depth_wp = self.camera.allocate_image_depth_forward(n, cc.width, cc.height)
             self._clear = SensorCamera.ClearData(clear_depth=cc.max_range)
             self._cam_xf = wp.empty(n, dtype=wp.transformf, device=device)
             self.depth = wp.to_torch(self._depth_wp)
         else:
             self.depth = torch.full((n, cc.height, cc.width), cc.max_range, device=device)
-        self.camera_mount = camera_mount_transform(robot)
+        self.camera_mount = camera_mount_transform(robot, cc)
 
         self.graph = None
         self._notify_graphs: dict[int, object] = {}  # captured notify_model_changed per flags value (_notify)

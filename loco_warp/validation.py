@@ -73,6 +73,7 @@ class OneOf:
 POSITIVE = Bound(0.0, lo_open=True)
 NON_NEGATIVE = Bound(0.0)
 AT_LEAST_ONE = Bound(1)
+FIELD_OF_VIEW = Bound(0.0, 180.0, lo_open=True, hi_open=True)
 UNIT = Bound(0.0, 1.0)
 UNIT_OPEN_LO = Bound(0.0, 1.0, lo_open=True)
 FLOAT32_MAX = 3.4028234663852886e38
@@ -135,7 +136,9 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     SimCfg: {"dt": POSITIVE, "substeps": AT_LEAST_ONE, "iterations": AT_LEAST_ONE, "ls_iterations": AT_LEAST_ONE,
              "nconmax": AT_LEAST_ONE, "njmax": AT_LEAST_ONE},
     CameraCfg: {"width": AT_LEAST_ONE, "height": AT_LEAST_ONE, "max_range": POSITIVE, "stack": AT_LEAST_ONE,
-                "salt_min": NON_NEGATIVE, "salt_max": NON_NEGATIVE},
+                "salt_min": NON_NEGATIVE, "salt_max": NON_NEGATIVE, "min_range": NON_NEGATIVE,
+                "encoding": OneOf(lambda: ("linear", "log_sqrt")), "vfov_deg": FIELD_OF_VIEW,
+                "hfov_deg": FIELD_OF_VIEW},
     DomainRandCfg: {"kp": NON_NEGATIVE, "kd": NON_NEGATIVE, "inertia_scale": POSITIVE, "friction": NON_NEGATIVE,
                     "mass_scale": POSITIVE, "motor_friction": NON_NEGATIVE, "motor_strength": POSITIVE,
                     "latency": NON_NEGATIVE, "inertial_interval": AT_LEAST_ONE},
@@ -320,6 +323,8 @@ def _check_cross(env: EnvCfg) -> None:
     cc = env.camera
     if cc.salt_min > cc.salt_max:
         raise UserError(f"env.camera.salt_min must be <= env.camera.salt_max ({cc.salt_max}), got {cc.salt_min}")
+    if cc.min_range >= cc.max_range:
+        raise UserError(f"env.camera.min_range must be < env.camera.max_range ({cc.max_range}), got {cc.min_range}")
     if cc.salt_max > cc.width * cc.height:
         raise UserError(f"env.camera.salt_max must be <= width * height ({cc.width * cc.height}), got {cc.salt_max}")
     faults = getattr(env, "faults", None)

@@ -50,3 +50,65 @@ def test_salt_noise_sets_between_3_and_30_pixels_to_max_range():
     for _ in range(20):
         counts.update(((env._compute_observations()["depth"][:, 0] == 1.0).flatten(1).sum(1)).tolist())
     assert len(counts) > 3  # K varies per frame
+
+
+def _clear_and_place(env, boxes):
+    """Park every obstacle slot underground, then stand ``boxes`` [(x, y, half_x, half_y)] (world, m) on slots
+    0.. as 2 m tall boxes in every env."""
+    n = env.num_envs
+    xf, half = (t.clone() for t in env.sim.obstacle_state())
+    xf[:, :, 2] = -20.0
+    xf[:, :, 3:] = torch.tensor([0.0, 0.0, 0.0, 1.0])
+    for k, (x, y, hx, hy) in enumerate(boxes):
+        xf[:, k, :3] = torch.stack([x, y, torch.ones(n)], dim=-1)
+        half[:, k] = torch.tensor([hx, hy, 1.0])
+    env.sim.set_obstacles(torch.ones(n, dtype=torch.bool), xf, half)
+    env.sim.notify_shapes()
+    env.sim.render_depth()
+    return env.sim.depth
+
+
+def test_reference_camera_looks_level_and_wide_and_encodes_log_sqrt():
+    """thin_obstacle's camera is the reference's: no pitch (a wall d ahead reads d on the optical axis), 85.5 deg
+    across (a pole 40 deg to the side is in the image, and out of it with square pixels' 60 deg), depth clipped to
+    [0.3, 10] m and encoded as the rescaled sqrt(log(d + 1))."""
+    import math
+
+    kw = dict(domain_rand__enabled=False, camera__salt_min=0, camera__salt_max=0)
+    env = make_env("thin_obstacle", 2, **kw)
+    cc = env.cfg.camera
+    assert (cc.pos, cc.pitch_deg, cc.vfov_deg, cc.min_range, cc.max_range, cc.encoding) == (
+        (0.23, 0.0, 0.0), 0.0, 60.0, 0.3, 10.0, "log_sqrt")
+    assert math.isclose(cc.hfov_deg, 85.46, abs_tol=0.01)
+    cam = env.base_pos + quat_rotate(env.base_quat, torch.tensor(cc.pos).expand(2, 3))
+    d = torch.tensor([0.8, 2.5])
+    depth = _clear_and_place(env, [(cam[:, 0] + d + 0.05, cam[:, 1], 0.05, 5.0)])
+    h, w = depth.shape[1:]
+    center = depth[:, h // 2 - 1: h // 2 + 1, w // 2 - 1: w // 2 + 1].mean(dim=(1, 2))
+    assert torch.allclose(center, d, atol=0.03), center
+    obs = env._compute_observations()["depth"][:, 0, h // 2, w // 2]
+    lo, hi = math.sqrt(math.log1p(0.3)), math.sqrt(math.log1p(10.0))
+    assert torch.allclose(obs, (torch.log1p(depth[:, h // 2, w // 2]).sqrt() - lo) / (hi - lo), atol=1e-5)
+
+    # A thin pole 1 m ahead, 40 deg to the left: inside the 42.7 deg half-width, outside a square image's 30 deg.
+    pole = [(cam[:, 0] + 1.0, cam[:, 1] + math.tan(math.radians(40.0)), 0.05, 0.05)]
+    row = _clear_and_place(env, pole)[:, h // 2]
+    assert ((row > 0.8) & (row < 1.1)).any(dim=1).all(), row
+    square = make_env("thin_obstacle", 2, camera__hfov_deg=None, **kw)
+    cam = square.base_pos + quat_rotate(square.base_quat, torch.tensor(cc.pos).expand(2, 3))
+    pole = [(cam[:, 0] + 1.0, cam[:, 1] + math.tan(math.radians(40.0)), 0.05, 0.05)]
+    assert (_clear_and_place(square, pole)[:, h // 2] > 5.0).all()
+
+
+def test_depth_encodings_clip_and_span_zero_to_one():
+    import pytest
+
+    from loco_warp.observations import encode_depth
+
+    d = torch.tensor([0.0, 0.3, 1.0, 10.0, 50.0])
+    assert torch.allclose(encode_depth(d, 10.0), torch.tensor([0.0, 0.03, 0.1, 1.0, 1.0]))
+    enc = encode_depth(d, 10.0, 0.3, "log_sqrt")
+    assert enc[0] == 0.0 and enc[1] == 0.0 and torch.isclose(enc[3], torch.tensor(1.0)) and enc[4] == enc[3]
+    assert 0.30 < float(enc[2]) < 0.32, "finer steps near: 1 m of 10 reads 0.31, not 0.1"
+    with pytest.raises(ValueError, match="unknown depth encoding"):
+        encode_depth(d, 10.0, 0.3, "cubic")

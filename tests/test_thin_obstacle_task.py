@@ -245,3 +245,30 @@ def test_paper_collision_count_matches_hand_built_contacts(env):
     assert env.collisions.tolist() == [1.0, 1.0, 0.0, 0.0]
     assert env.collisions_force.tolist() == [1.0, 0.0, 0.0, 0.0], "the force count sees obstacles only"
     env.restart_all_episodes()
+
+
+def test_a_checkpoints_camera_replaces_the_tasks(capsys):
+    """A run saved before the camera had a mount of its own (no pos, pitch, fov, encoding keys) plays with the
+    camera it rendered with: the robot's mount, linear depth to its saved 3 m; a run saved with the reference
+    camera keeps it."""
+    from types import SimpleNamespace
+
+    from loco_warp.config import CameraCfg
+    from loco_warp.runner import restore_camera
+    from tasks.thin_obstacle.config import reference_camera
+
+    old = {"env": {"camera": {"enabled": True, "width": 64, "height": 64, "max_range": 3.0, "stack": 4,
+                              "salt_min": 3, "salt_max": 30}}}
+    cfg = SimpleNamespace(camera=reference_camera())
+    restore_camera(cfg, old, "old/model_1.pt")
+    assert cfg.camera == CameraCfg(), cfg.camera
+    assert "max_range 3.0 (task: 10.0)" in capsys.readouterr().out
+    from loco_warp.config import to_dict
+
+    new = {"env": {"camera": to_dict(reference_camera())}}
+    cfg = SimpleNamespace(camera=reference_camera())
+    restore_camera(cfg, new, "new/model_1.pt")
+    assert cfg.camera == reference_camera() and capsys.readouterr().out == ""
+    cfg = SimpleNamespace(camera=CameraCfg(enabled=False))
+    restore_camera(cfg, None, "bare.pt")  # no run config: nothing to restore
+    assert cfg.camera == CameraCfg(enabled=False)

@@ -18,6 +18,7 @@ from ..runner import (
     load_into_runner,
     make_env,
     make_runner,
+    restore_camera,
     save_run_config,
     saved_model,
 )
@@ -45,9 +46,10 @@ class TrainingRun:
     """This process's torchrun ranks; None for a single-process run."""
 
 
-def _checkpoint_to_resume(args, spec, train_cfg) -> tuple[str | None, dict | None]:
+def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, dict | None]:
     """(path, checkpoint) named by ``--resume`` / ``--checkpoint`` / ``--load_run``, read and checked against this
-    run's policy before the env is built; (None, None) for a fresh run."""
+    run's policy before the env is built, whose camera becomes the checkpoint's (:func:`restore_camera`); (None,
+    None) for a fresh run."""
     log_root = getattr(args, "log_root", "logs")
     checkpoint = run_checkpoint(getattr(args, "load_run", None), getattr(args, "checkpoint", None), log_root,
                                 spec.name)
@@ -66,6 +68,7 @@ def _checkpoint_to_resume(args, spec, train_cfg) -> tuple[str | None, dict | Non
     if model is not None and model.activation != train_cfg.model.activation:  # the weights' shapes agree
         raise UserError(f"checkpoint '{path}' was trained with {model.activation} MLPs, this run builds "
                         f"{train_cfg.model.activation}: add --set train.model.activation={model.activation}")
+    restore_camera(env_cfg, saved, path)
     return path, ckpt
 
 
@@ -80,7 +83,7 @@ def start_training(args, ranks: Ranks | None = None) -> TrainingRun:
     check_log_writer(train_cfg)
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
-    resume_path, ckpt = _checkpoint_to_resume(args, spec, train_cfg)
+    resume_path, ckpt = _checkpoint_to_resume(args, spec, env_cfg, train_cfg)
     main_rank = ranks is None or ranks.is_main
     explicit, run_name = getattr(args, "log_dir", None), getattr(args, "run_name", None)
     existed = bool(explicit) and os.path.isdir(explicit)

@@ -10,6 +10,8 @@ LocoTransformer code (vision4leg), the code the paper builds on, lays it out.
 * control every 40 ms (8 physics steps of 5 ms, the reference's 25 Hz), 999-step episodes;
 * the reference's fall: base height below 0.2 m or its up axis' z below 0.6 (tilt > 53 deg); touching a box or a
   fence ends nothing (no ``stuck`` termination);
+* the reference's depth camera (:func:`reference_camera`): 0.23 m ahead of the trunk, no pitch, 60 x 85.5 deg,
+  depth clipped to 0.3-10 m and log-sqrt encoded;
 * proprioception is the paper's 93-D (``EnvCfg.proprio = "paper"``: roll, pitch, their rates, joints, last action,
   base displacement; no yaw).
 
@@ -27,7 +29,7 @@ import math
 import torch
 
 from loco_warp import mdp
-from loco_warp.config import EnvCfg, EventTerm, ObstacleCfg, RewardTerm, TerminationTerm
+from loco_warp.config import CameraCfg, EnvCfg, EventTerm, ObstacleCfg, RewardTerm, TerminationTerm
 from loco_warp.sim import PARK_Z
 
 NUM_BOXES = 50
@@ -170,11 +172,22 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
     env.shapes_changed = True  # the env notifies the solver once after the events
 
 
+def reference_camera() -> CameraCfg:
+    """The reference code's depth camera on a 64 x 64 image, 4 frames stacked, 3-29 salt pixels (its "blinding
+    spots") per frame: mounted 0.23 m ahead of the trunk origin looking along the base's +x with no pitch; 60 deg
+    vertical field of view with a projection aspect of 1.6, i.e. 2 atan(1.6 tan 30 deg) = 85.5 deg across; depth
+    clipped to [0.3, 10] m and encoded by its ``sqrt(log(d + 1))``, rescaled to [0, 1]. (The reference's camera
+    takes world-up as its up vector; this one is fixed to the base, so it rolls with it.)"""
+    return CameraCfg(pos=(0.23, 0.0, 0.0), pitch_deg=0.0, vfov_deg=60.0,
+                     hfov_deg=math.degrees(2.0 * math.atan(1.6 * math.tan(math.radians(30.0)))),
+                     min_range=0.3, max_range=10.0, encoding="log_sqrt", salt_min=3, salt_max=29)
+
+
 def make_env_cfg(play: bool = False) -> EnvCfg:
     """The paper's Thin Obstacle (module docstring): flat ground, 50 boxes (0.46 x 0.46 x 1.4 m) >= 1 m apart in x
     in [2.5, 28.5] m, y in [-3, 3] m, between two fences at y = +-3.1 m; full density in training and play (the
-    reference trains at full density); 40 ms control; the reference's fall; no stuck ending; the paper's 93-D
-    proprioception. ``play`` changes nothing: training already runs the evaluated course."""
+    reference trains at full density); 40 ms control; the reference's fall; no stuck ending; the reference's
+    camera; the paper's 93-D proprioception. ``play`` changes nothing: training already runs the evaluated course."""
     cfg = EnvCfg(
         task="thin_obstacle",
         obstacles=ObstacleCfg(
@@ -191,6 +204,7 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
         events={"obstacles": EventTerm(func=corridor_layout,
                                        params={"min_spacing": MIN_SPACING, "candidates": 64})},
         proprio="paper",
+        camera=reference_camera(),
         spawn_xy_range=SPAWN_XY_RANGE,
         # A shaping term beyond the paper's reward, off (weight 0) and logged: a robot pressed against a box for
         # the rest of its episode is what the learnable reward trains here (docs/learning.md#why-does-the-mamba-

@@ -46,8 +46,12 @@ def rollout(task: str):
     from loco_warp.env import LocoEnv
     from loco_warp.registry import get_task
 
+    from loco_warp.config import CameraCfg
+
     cfg = get_task(task).make_env_cfg()
     cfg.num_envs, cfg.device, cfg.seed = NUM_ENVS, "cpu", SEED
+    cfg.camera = CameraCfg()  # the camera both tasks had when the reference was written (thin_obstacle's is now the
+    # reference code's; the terms' contract, not the camera, is what the recording pins)
     env = LocoEnv(cfg, robots.get_robot(cfg.robot))
     g = torch.Generator().manual_seed(7)
     obs = env.get_observations()
