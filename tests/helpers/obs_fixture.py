@@ -43,10 +43,9 @@ def rollout(task: str):
     """Run the seeded rollout of ``task``; ``(arrays saved for it (see the module docstring), the env)``."""
     sys.path.insert(0, ROOT)
     import robots
+    from loco_warp.config import CameraCfg
     from loco_warp.env import LocoEnv
     from loco_warp.registry import get_task
-
-    from loco_warp.config import CameraCfg
 
     cfg = get_task(task).make_env_cfg()
     cfg.num_envs, cfg.device, cfg.seed = NUM_ENVS, "cpu", SEED
