@@ -207,8 +207,9 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
         camera=reference_camera(),
         spawn_xy_range=SPAWN_XY_RANGE,
         # A shaping term beyond the paper's reward, off (weight 0) and logged: a robot pressed against a box for
-        # the rest of its episode is what the learnable reward trains here (docs/learning.md#why-does-the-mamba-
-        # stop-at-the-first-box); switch it on with --set "env.reward_weights={'obstacle_contact': -0.2}".
+        # the rest of its episode is what the learnable reward trains here
+        # (docs/learning.md#why-does-the-mamba-stop-at-the-first-box);
+        # switch it on with --set "env.reward_weights={'obstacle_contact': -0.2}".
         rewards={"obstacle_contact": RewardTerm(func=mdp.obstacle_contact, weight=0.0)},
     )
     cfg.sim.substeps = CONTROL_SUBSTEPS
