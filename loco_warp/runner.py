@@ -278,19 +278,30 @@ def find_trained_policy(args, task_name: str, train_cfg):
     return path, ckpt, run_cfg
 
 
-def restore_camera(env_cfg, run_cfg: dict | None, path: str) -> None:
+def camera_overrides(args) -> set[str]:
+    """Names of the :class:`~loco_warp.config.CameraCfg` fields that ``--set env.camera.<field>=...`` sets."""
+    names = set()
+    for assignment in getattr(args, "set", []) or []:
+        path = assignment.partition("=")[0].strip()
+        if path.startswith("env.camera."):
+            names.add(path.removeprefix("env.camera.").split(".")[0])
+    return names
+
+
+def restore_camera(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = frozenset()) -> None:
     """The camera a checkpoint's policy was trained with replaces the task's (a policy is tied to its sensor): each
-    :class:`~loco_warp.config.CameraCfg` field but ``enabled`` takes its value from the ``env.camera`` of the run
-    config beside the checkpoint, and a field that config lacks (a run from before the field existed) takes the
-    field's default, which is what such a run rendered with. Prints a note naming the fields that changed; nothing
-    happens for a checkpoint without a saved camera."""
+    :class:`~loco_warp.config.CameraCfg` field but ``enabled`` and those in ``keep`` (the ones the command line set,
+    :func:`camera_overrides`) takes its value from the ``env.camera`` of the run config beside the checkpoint, and
+    a field that config lacks (a run from before the field existed) takes the field's default, which is what such a
+    run rendered with. Prints a note naming the fields that changed; nothing happens for a checkpoint without a
+    saved camera."""
     saved = ((run_cfg or {}).get("env") or {}).get("camera")
     if not isinstance(saved, dict):
         return
     cc, default = env_cfg.camera, CameraCfg()
     changed = []
     for f in dataclasses.fields(CameraCfg):
-        if f.name == "enabled":
+        if f.name == "enabled" or f.name in keep:
             continue
         value = saved.get(f.name, getattr(default, f.name))
         value = tuple(value) if isinstance(value, list) else value
@@ -330,7 +341,7 @@ def load_trained_policy(args) -> TrainedPolicy:
     observations the policy was trained on) and a runner without a run folder holding the checkpoint's weights."""
     spec, env_cfg, train_cfg = build_configs(args, play=True)
     path, ckpt, run_cfg = find_trained_policy(args, spec.name, train_cfg)
-    restore_camera(env_cfg, run_cfg, path)
+    restore_camera(env_cfg, run_cfg, path, keep=camera_overrides(args))
     env = make_env(env_cfg)
     check_obs_compatible(path, run_cfg, env)
     runner, _ = make_runner(env, train_cfg, log_dir=None)

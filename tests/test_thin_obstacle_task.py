@@ -272,3 +272,12 @@ def test_a_checkpoints_camera_replaces_the_tasks(capsys):
     cfg = SimpleNamespace(camera=CameraCfg(enabled=False))
     restore_camera(cfg, None, "bare.pt")  # no run config: nothing to restore
     assert cfg.camera == CameraCfg(enabled=False)
+    # what the command line sets stays (a mismatch is then the observation check's to refuse)
+    from loco_warp.runner import camera_overrides
+
+    keep = camera_overrides(SimpleNamespace(set=["env.camera.stack=2", "train.seed=1", "env.camera.max_range = 5"]))
+    assert keep == {"stack", "max_range"}
+    cfg = SimpleNamespace(camera=reference_camera())
+    cfg.camera.stack = 2
+    restore_camera(cfg, old, "old/model_1.pt", keep=keep)
+    assert cfg.camera.stack == 2 and cfg.camera.max_range == 10.0 and cfg.camera.encoding == "linear"

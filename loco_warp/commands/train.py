@@ -14,6 +14,7 @@ from ..distributed import Ranks, backend_for, ranks_from_env, setup_rank, shutdo
 from ..errors import UserError
 from ..runner import (
     build_configs,
+    camera_overrides,
     check_log_writer,
     load_into_runner,
     make_env,
@@ -68,7 +69,7 @@ def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, d
     if model is not None and model.activation != train_cfg.model.activation:  # the weights' shapes agree
         raise UserError(f"checkpoint '{path}' was trained with {model.activation} MLPs, this run builds "
                         f"{train_cfg.model.activation}: add --set train.model.activation={model.activation}")
-    restore_camera(env_cfg, saved, path)
+    restore_camera(env_cfg, saved, path, keep=camera_overrides(args))
     return path, ckpt
 
 
