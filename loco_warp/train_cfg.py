@@ -73,6 +73,10 @@ class ModelCfg:
     """Mamba inner width E = expand x d."""
     num_heads: int = 4
     """Attention heads of the transformer policies (d_model must be a multiple of it)."""
+    proprio_normalization: bool = False
+    """Feed the proprioception through a running mean / std normalization (rsl-rl's ``EmpiricalNormalization``,
+    as the reference code normalizes its proprioception), its statistics updated from every rollout after the
+    update; False: the raw values (each O(1) by construction; docs/design.md#observations-and-actions)."""
     activation: str = "elu"
     """MLP activation, "elu" or "relu": ReLU heads can die and leave a constant action (docs/design.md#elu-mlps)."""
     checkpoint_layers: bool = False
@@ -91,7 +95,8 @@ class ModelCfg:
 
 MODEL_ARGS: dict[str, str] = {
     **{name: name for name in ("d_model", "num_tokens", "proprio_hidden", "head_hidden", "num_layers", "d_state",
-                               "d_conv", "expand", "num_heads", "activation", "checkpoint_layers")},
+                               "d_conv", "expand", "num_heads", "activation", "checkpoint_layers",
+                               "proprio_normalization")},
     "scan_impl": "scan.impl", "scan_block": "scan.block", "scan_chunk": "scan.chunk",
     "scan_fast_math": "scan.experimental.fast_math", "scan_reduce": "scan.experimental.reduce",
     "scan_state_split": "scan.experimental.state_split", "scan_max_registers": "scan.experimental.max_registers",

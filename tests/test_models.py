@@ -551,3 +551,37 @@ def test_saturated_tanh_gaussian_keeps_actions_invertible_and_ratios_finite():
     # Unbounded, both means map every sample to a = 1.0 and the log-ratio is ~1e4 (exp overflows).
     assert (new - old).abs().max() < 1.0
     assert torch.allclose(d.deterministic_output(torch.tensor([50.0])), torch.tanh(torch.tensor(3.0)))
+
+
+@pytest.mark.parametrize("policy", ["mamba", "proprio_mlp"])
+def test_proprio_normalization_learns_the_rollout_statistics_and_standardizes(policy):
+    """``proprio_normalization``: update_normalization (train mode) moves the running mean / std to the rollout's;
+    the normalized model then reads ``x`` as the raw model reads ``(x - mean) / std``; eval mode learns nothing;
+    off by default (no normalizer in the state dict, so older checkpoints still load)."""
+    torch.manual_seed(0)
+    raw = _model(policy)
+    norm = _model(policy, proprio_normalization=True)
+    assert not any("proprio_norm" in k for k in raw.state_dict())
+    missing = norm.load_state_dict(raw.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("proprio_norm.") for k in missing)
+    shift, scale = torch.linspace(-3.0, 3.0, 93), torch.linspace(0.01, 5.0, 93)
+    g = torch.Generator().manual_seed(1)
+    rollout = torch.randn(24, 64, 93, generator=g) * scale + shift  # [T, N, 93]
+    norm.eval()
+    norm.update_normalization(TensorDict({"proprio": rollout.flatten(0, 1)}, batch_size=[24 * 64]))
+    assert torch.equal(norm.proprio_norm.mean, torch.zeros(93))  # eval: no update
+    norm.train()
+    norm.update_normalization(TensorDict({"proprio": rollout.flatten(0, 1)}, batch_size=[24 * 64]))
+    flat = rollout.flatten(0, 1)
+    assert torch.allclose(norm.proprio_norm.mean, flat.mean(0), atol=1e-4)
+    assert torch.allclose(norm.proprio_norm.std, flat.std(0, unbiased=False), rtol=1e-3)
+    obs = _obs(4, seed=2)
+    x = obs["proprio"] * scale + shift
+    std = norm.proprio_norm.std + norm.proprio_norm.eps
+    standardized = TensorDict({"proprio": (x - norm.proprio_norm.mean) / std, "depth": obs["depth"]},
+                              batch_size=[4])
+    raw.eval(), norm.eval()
+    with torch.no_grad():
+        a = norm(TensorDict({"proprio": x, "depth": obs["depth"]}, batch_size=[4]))
+        b = raw(standardized)
+    assert torch.allclose(a, b, atol=1e-5)

@@ -78,3 +78,17 @@ def test_mixed_precision_trains_through_the_runner(small_env, tmp_path):
     after = runner.alg.get_policy().state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)
     assert all(torch.isfinite(v).all() for v in after.values() if v.is_floating_point())
+
+
+def test_proprio_normalization_learns_from_the_rollouts_and_is_saved(small_env, tmp_path):
+    """``train.model.proprio_normalization``: PPO's update feeds every rollout to the running statistics (count =
+    iterations x steps x envs) and the checkpoint carries them."""
+    cfg = TrainCfg(policy="mamba", num_steps_per_env=8, save_interval=1,
+                   model=ModelCfg(d_model=32, proprio_hidden=(32,), head_hidden=(32,), proprio_normalization=True))
+    runner, _ = make_runner(small_env, cfg, log_dir=str(tmp_path))
+    runner.learn(2)
+    norm = runner.alg.actor.proprio_norm
+    assert int(norm.count) == 2 * 8 * small_env.num_envs
+    assert norm.std.min() > 0 and not torch.equal(norm.mean, torch.zeros_like(norm.mean))
+    saved = torch.load(tmp_path / "model_1.pt", weights_only=False)["actor_state_dict"]
+    assert torch.equal(saved["proprio_norm._mean"].squeeze(0), norm.mean)

@@ -22,6 +22,7 @@ import copy
 
 import torch
 import torch.nn as nn
+from rsl_rl.modules import EmpiricalNormalization
 from rsl_rl.utils import resolve_class, unpad_trajectories
 from tensordict import TensorDict
 
@@ -114,6 +115,7 @@ class TokenModel(nn.Module):
         checkpoint_layers: bool = False,
         mixed_precision: bool = False,
         activation: str = "elu",
+        proprio_normalization: bool = False,
         distribution_cfg: dict | None = None,
     ) -> None:
         super().__init__()
@@ -137,6 +139,8 @@ class TokenModel(nn.Module):
             p_dim = obs[self.proprio_key].shape[-1]
             self.proprio_dim = p_dim
             self.proprio_enc = nn.Sequential(_mlp((p_dim, *proprio_hidden), act), nn.Linear(proprio_hidden[-1], d))
+            # running mean / std of the proprioception (rsl-rl's), updated by update_normalization
+            self.proprio_norm = EmpiricalNormalization(p_dim) if proprio_normalization else nn.Identity()
         if self.depth_key is not None:
             c, h, w = obs[self.depth_key].shape[1:]
             self.depth_shape = (c, h, w)
@@ -185,7 +189,8 @@ class TokenModel(nn.Module):
         """[B, S, d] tokens of one control step (before any fusion)."""
         parts = []
         if proprio is not None:  # observations in the model's dtype (float32; float64 after .double())
-            parts.append(self.proprio_enc(proprio.to(self.proprio_enc[-1].weight.dtype))[:, None])
+            proprio = self.proprio_norm(proprio.to(self.proprio_enc[-1].weight.dtype))
+            parts.append(self.proprio_enc(proprio)[:, None])
         if depth is not None:
             if depth.dtype == torch.uint8:
                 depth = depth.float() / 255.0
@@ -335,7 +340,11 @@ class TokenModel(nn.Module):
         return self.distribution.kl_divergence(old_params, new_params)
 
     def update_normalization(self, obs) -> None:
-        pass
+        """Update the proprioception's running statistics (``proprio_normalization``) from ``obs[..., D]``, the
+        rollout's observations flattened over time and envs (rsl-rl's PPO calls it once per update)."""
+        if isinstance(getattr(self, "proprio_norm", None), EmpiricalNormalization):
+            p = obs[self.proprio_key].reshape(-1, self.proprio_dim)
+            self.proprio_norm.update(p.to(self.proprio_enc[-1].weight.dtype))
 
     # --- export ---------------------------------------------------------------------------------
     def as_jit(self) -> nn.Module:
