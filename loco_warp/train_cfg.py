@@ -76,7 +76,8 @@ class ModelCfg:
     proprio_normalization: bool = False
     """Feed the proprioception through a running mean / std normalization (rsl-rl's ``EmpiricalNormalization``,
     as the reference code normalizes its proprioception), its statistics updated from every rollout after the
-    update; False: the raw values (each O(1) by construction; docs/design.md#observations-and-actions)."""
+    update. Off: the raw values are O(1) by construction, and one seed with it is no clear gain
+    (docs/learning.md#does-the-references-camera-free-it)."""
     activation: str = "elu"
     """MLP activation, "elu" or "relu": ReLU heads can die and leave a constant action (docs/design.md#elu-mlps)."""
     checkpoint_layers: bool = False

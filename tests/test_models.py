@@ -439,14 +439,20 @@ def test_every_policy_builds_and_runs_both_modes(policy):
         assert not any("proprio" in k for k in m.state_dict())
 
 
-@pytest.mark.parametrize("policy", ["mamba", "concat"])
+@pytest.mark.parametrize("policy", ["mamba", "concat", "mamba_normalized"])
 def test_export_onnx_and_torchscript_match_eager_over_30_steps(tmp_path, policy):
+    """``mamba_normalized``: with ``proprio_normalization`` and learned statistics, which the exports carry."""
     import onnxruntime as ort
 
     from loco_warp.models.export import export_jit, export_onnx
 
     torch.manual_seed(0)
-    m = _model(policy, n=1).eval()
+    normalized = policy.endswith("_normalized")
+    m = _model(policy.removesuffix("_normalized"), n=1, proprio_normalization=normalized)
+    if normalized:
+        m.update_normalization(TensorDict({"proprio": torch.randn(256, 93) * 3.0 + 1.0}, batch_size=[256]))
+        assert m.proprio_norm.mean.abs().max() > 0.1
+    m.eval()
     export_onnx(m, str(tmp_path / "p.onnx"))
     jit = export_jit(m, str(tmp_path / "p.pt"))
     jit = torch.jit.load(str(tmp_path / "p.pt"))
