@@ -343,6 +343,20 @@ class FaultCfg:
 
 
 @dataclass(kw_only=True)
+class ActionCfg:
+    """What the policy's outputs drive (``loco_warp.actions``)."""
+
+    space: str = "joint"
+    """"joint": one output per joint, an offset from the stance (``RobotCfg.action_scale``); "mirrored": the
+    reference code's 6 outputs, absolute (hip, thigh, calf) targets of the front legs copied to the diagonal rear
+    legs (a trot)."""
+    center: tuple[float, float, float] = (0.0, 0.9, -1.8)
+    """"mirrored": (hip, thigh, calf) target at output 0 [rad] (the reference's A1 values)."""
+    half_range: tuple[float, float, float] = (0.05, 0.5, 0.5)
+    """"mirrored": (hip, thigh, calf) target change at output +-1 [rad] (the reference's)."""
+
+
+@dataclass(kw_only=True)
 class EnvCfg:
     """Everything that defines a vectorized locomotion environment."""
 
@@ -360,6 +374,8 @@ class EnvCfg:
     """Control steps before a time-out (the control period is ``sim.dt * sim.substeps``)."""
     sim: SimCfg = field(default_factory=SimCfg)
     """Physics settings."""
+    actions: ActionCfg = field(default_factory=ActionCfg)
+    """Action space."""
     camera: CameraCfg = field(default_factory=CameraCfg)
     """Depth camera."""
     domain_rand: DomainRandCfg = field(default_factory=DomainRandCfg)

@@ -31,6 +31,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from . import mdp
+from .actions import ActionMap
 from .config import EnvCfg
 from .faults import FaultInjector
 from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
@@ -78,7 +79,9 @@ class LocoEnv(VecEnv):
         self._time_out_terms = [(k, t) for k, t in self.termination_terms.items() if t.time_out]
         self.device = resolve_device(cfg.device)
         self.num_envs = n = cfg.num_envs
-        self.num_actions = robot.num_joints
+        self.action_map = ActionMap(cfg.actions, robot, self.device)
+        self.num_actions = self.action_map.num_actions
+        """Policy outputs per step (``env.actions.space``); ``self.actions`` holds the ``[N, J]`` joint action."""
         self.max_episode_length = int(cfg.episode_length)
         self.control_dt = cfg.sim.dt * cfg.sim.substeps
         self.gen = torch.Generator(device=self.device)
@@ -92,7 +95,7 @@ class LocoEnv(VecEnv):
         self.common_step_counter = 0
         self.last_inertial_step: int | None = None  # control step of the last mass/inertia redraw
         self.shapes_changed = False  # an event changed shapes and the solver was not notified yet
-        self.actions = torch.zeros(n, self.num_actions, device=dev)
+        self.actions = torch.zeros(n, robot.num_joints, device=dev)
 
         dr = cfg.domain_rand
         self.max_delay = int(math.ceil(dr.latency[1] / self.control_dt - 1e-6)) if dr.enabled else 0
@@ -166,8 +169,8 @@ class LocoEnv(VecEnv):
     def step(self, actions: torch.Tensor):
         if actions.shape != (self.num_envs, self.num_actions):
             raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
-        self.actions = torch.nan_to_num(actions.to(self.device, torch.float32), 0.0).clamp(-1.0, 1.0)
-        self.sim.target_q[:, 7:] = self.default_joint_pos + self.robot.action_scale * self.actions
+        actions = torch.nan_to_num(actions.to(self.device, torch.float32), 0.0).clamp(-1.0, 1.0)
+        self.actions, self.sim.target_q[:, 7:] = self.action_map(actions)
         self.sim.step()
         self.episode_length_buf += 1
         self.common_step_counter += 1
@@ -410,7 +413,7 @@ class LocoEnv(VecEnv):
         q[:, 0:2] = self.spawn_pos[:, 0:2]
         q[:, 2] = self.spawn_pos[:, 2] + self.robot.init_base_height
         q[:, 3:7] = yaw_quat(yaw)
-        q[:, 7:] += (torch.rand(n, self.num_actions, device=dev, generator=g) * 2 - 1) * self.cfg.init_joint_noise
+        q[:, 7:] += (torch.rand(n, self.robot.num_joints, device=dev, generator=g) * 2 - 1) * self.cfg.init_joint_noise
         m = mask[:, None]
         self.sim.joint_q[:] = torch.where(m, q, self.sim.joint_q)
         self.sim.joint_qd[:] = torch.where(m, torch.zeros_like(self.sim.joint_qd), self.sim.joint_qd)

@@ -300,7 +300,7 @@ def randomize_physics(env, env_mask: torch.Tensor) -> None:
         env.inertia_scale = sel(u(dr.inertia_scale, n, b), env.inertia_scale)
     steps = torch.round(u(dr.latency, n) / env.control_dt).long().clamp(0, env.max_delay)
     env.delay = sel(steps, env.delay)
-    j = env.num_actions
+    j = env.robot.num_joints
     s = env.motor_strength[:, None].expand(n, j)
     env.sim.set_physics_params(
         mask,

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .config import (
+    ActionCfg,
     CameraCfg,
     DomainRandCfg,
     EnvCfg,
@@ -102,6 +103,12 @@ def _proprio_sets():
     return getattr(observations, "PROPRIO_SETS", None)
 
 
+def _action_spaces():
+    from .actions import SPACES
+
+    return SPACES
+
+
 def _fault_kinds():
     from .faults import KINDS
 
@@ -154,6 +161,7 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     FaultCfg: {"state_fraction": UNIT, "depth_fraction": UNIT, "overflow_fraction": UNIT,
                "overflow_envs": NON_NEGATIVE, "kind": OneOf(_fault_kinds), "huge_value": POSITIVE,
                "depth_pixels": AT_LEAST_ONE},
+    ActionCfg: {"space": OneOf(_action_spaces), "half_range": NON_NEGATIVE},
     EnvCfg: {"num_envs": AT_LEAST_ONE, "episode_length": AT_LEAST_ONE, "steps_per_iteration": AT_LEAST_ONE,
              "spawn_yaw_range": NON_NEGATIVE, "init_joint_noise": NON_NEGATIVE, "spawn_xy_range": NON_NEGATIVE,
              "reward_preset": OneOf(_reward_presets), "proprio": OneOf(_proprio_sets)},

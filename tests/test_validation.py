@@ -114,6 +114,8 @@ def test_wrong_types(assignment, needles):
     ("train.policy='mamba2'", ["train.policy", "mamba", "'mamba2'"]),
     ("env.faults.state_fraction=1.5", ["env.faults.state_fraction", "in [0, 1]"]),
     ("env.faults.kind='zero'", ["env.faults.kind", "nan", "'zero'"]),
+    ("env.actions.space=trot", ["env.actions.space", "joint, mirrored", "'trot'"]),
+    ("env.actions.half_range=(0.05, -0.5, 0.5)", ["env.actions.half_range", ">= 0"]),
     ("env.faults.overflow_envs=(64,)", ["env.faults.overflow_envs", "num_envs (64)", "64"]),
     ("train.model.d_model=0", ["train.model.d_model", ">= 1", "0"]),
     ("train.model.num_tokens=48", ["train.model.num_tokens", "32, 64, 256", "48"]),
