@@ -12,7 +12,7 @@ from typing import Any
 
 from .checkpoints import find_checkpoint, run_checkpoint, run_config_of
 from .cli import apply_override, get_task_or_fail, warp_compile_count, warp_compile_report
-from .config import CameraCfg, to_dict
+from .config import to_dict
 from .errors import UserError
 
 
@@ -278,14 +278,40 @@ def find_trained_policy(args, task_name: str, train_cfg):
     return path, ckpt, run_cfg
 
 
-def camera_overrides(args) -> set[str]:
-    """Names of the :class:`~loco_warp.config.CameraCfg` fields that ``--set env.camera.<field>=...`` sets."""
+def section_overrides(args, section: str) -> set[str]:
+    """Names of the fields of ``env.<section>`` (e.g. "camera") that ``--set env.<section>.<field>=...`` sets."""
     names = set()
+    prefix = f"env.{section}."
     for assignment in getattr(args, "set", []) or []:
         path = assignment.partition("=")[0].strip()
-        if path.startswith("env.camera."):
-            names.add(path.removeprefix("env.camera.").split(".")[0])
+        if path.startswith(prefix):
+            names.add(path.removeprefix(prefix).split(".")[0])
     return names
+
+
+def camera_overrides(args) -> set[str]:
+    """Names of the :class:`~loco_warp.config.CameraCfg` fields that ``--set env.camera.<field>=...`` sets."""
+    return section_overrides(args, "camera")
+
+
+def _restore_section(env_cfg, run_cfg: dict | None, path: str, section: str, skip: set[str], keep: set[str],
+                     what: str) -> None:
+    saved = ((run_cfg or {}).get("env") or {}).get(section)
+    if not isinstance(saved, dict):
+        return
+    current = getattr(env_cfg, section)
+    default = type(current)()
+    changed = []
+    for f in dataclasses.fields(current):
+        if f.name in skip or f.name in keep:
+            continue
+        value = saved.get(f.name, getattr(default, f.name))
+        value = tuple(value) if isinstance(value, list) else value
+        if value != getattr(current, f.name):
+            changed.append(f"{f.name} {value!r} (task: {getattr(current, f.name)!r})")
+            setattr(current, f.name, value)
+    if changed:
+        print(f"note: the {what} of the run beside '{path}' replaces the task's: {', '.join(changed)}")
 
 
 def restore_camera(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = frozenset()) -> None:
@@ -295,21 +321,24 @@ def restore_camera(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = fr
     a field that config lacks (a run from before the field existed) takes the field's default, which is what such a
     run rendered with. Prints a note naming the fields that changed; nothing happens for a checkpoint without a
     saved camera."""
-    saved = ((run_cfg or {}).get("env") or {}).get("camera")
-    if not isinstance(saved, dict):
-        return
-    cc, default = env_cfg.camera, CameraCfg()
-    changed = []
-    for f in dataclasses.fields(CameraCfg):
-        if f.name == "enabled" or f.name in keep:
-            continue
-        value = saved.get(f.name, getattr(default, f.name))
-        value = tuple(value) if isinstance(value, list) else value
-        if value != getattr(cc, f.name):
-            changed.append(f"{f.name} {value!r} (task: {getattr(cc, f.name)!r})")
-            setattr(cc, f.name, value)
-    if changed:
-        print(f"note: the camera of the run beside '{path}' replaces the task's: {', '.join(changed)}")
+    _restore_section(env_cfg, run_cfg, path, "camera", {"enabled"}, set(keep), "camera")
+
+
+def restore_actions(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = frozenset()) -> None:
+    """The action space a checkpoint's policy was trained with replaces the task's (its outputs mean nothing in
+    another), as :func:`restore_camera` does for the camera: each :class:`~loco_warp.config.ActionCfg` field not in
+    ``keep`` (set on the command line, ``section_overrides(args, "actions")``) from the saved ``env.actions``; a run
+    saved before the field existed drove the joint offsets, the default. Nothing happens without a saved env."""
+    env = (run_cfg or {}).get("env")
+    if isinstance(env, dict) and "actions" not in env:  # from before action spaces: the joint offsets
+        run_cfg = {"env": {"actions": {}}}
+    _restore_section(env_cfg, run_cfg, path, "actions", set(), set(keep), "action space")
+
+
+def restore_policy_interface(env_cfg, run_cfg: dict | None, path: str, args) -> None:
+    """:func:`restore_camera` and :func:`restore_actions`, keeping what ``args.set`` sets."""
+    restore_camera(env_cfg, run_cfg, path, keep=camera_overrides(args))
+    restore_actions(env_cfg, run_cfg, path, keep=section_overrides(args, "actions"))
 
 
 @dataclass
@@ -337,11 +366,12 @@ class TrainedPolicy:
 def load_trained_policy(args) -> TrainedPolicy:
     """A trained policy ready to roll out (play.py, evaluate.py): the play configs of ``args``
     (:func:`build_configs`), the checkpoint it names with the policy settings saved beside it
-    (:func:`find_trained_policy`) and its camera (:func:`restore_camera`), the env (checked to give the
-    observations the policy was trained on) and a runner without a run folder holding the checkpoint's weights."""
+    (:func:`find_trained_policy`), its camera and action space (:func:`restore_policy_interface`), the env
+    (checked to give the observations the policy was trained on) and a runner without a run folder holding the
+    checkpoint's weights."""
     spec, env_cfg, train_cfg = build_configs(args, play=True)
     path, ckpt, run_cfg = find_trained_policy(args, spec.name, train_cfg)
-    restore_camera(env_cfg, run_cfg, path, keep=camera_overrides(args))
+    restore_policy_interface(env_cfg, run_cfg, path, args)
     env = make_env(env_cfg)
     check_obs_compatible(path, run_cfg, env)
     runner, _ = make_runner(env, train_cfg, log_dir=None)

@@ -62,3 +62,45 @@ def test_env_takes_six_outputs_and_observes_the_twelve_joint_actions():
     torch.testing.assert_close(obs["proprio"][:, PROPRIO_LAYOUTS["paper"]["action"]], joint)
     with pytest.raises(ValueError, match="actions must have shape"):
         env.step(torch.zeros(2, 12))
+
+
+def test_restore_actions_takes_the_checkpoints_space(capsys):
+    """A run saved before action spaces existed drove the joint offsets; a saved space replaces the task's;
+    what the command line sets stays; no saved env: nothing changes."""
+    from types import SimpleNamespace
+
+    from loco_warp.config import to_dict
+    from loco_warp.runner import restore_actions, section_overrides
+
+    cfg = SimpleNamespace(actions=ActionCfg(space="mirrored"))
+    restore_actions(cfg, {"env": {"camera": {}}}, "old/model_1.pt")
+    assert cfg.actions == ActionCfg() and "space 'joint' (task: 'mirrored')" in capsys.readouterr().out
+    cfg = SimpleNamespace(actions=ActionCfg())
+    restore_actions(cfg, {"env": {"actions": to_dict(ActionCfg(space="mirrored"))}}, "new/model_1.pt")
+    assert cfg.actions.space == "mirrored"
+    cfg = SimpleNamespace(actions=ActionCfg())
+    restore_actions(cfg, None, "bare.pt")
+    assert cfg.actions == ActionCfg()
+    keep = section_overrides(SimpleNamespace(set=["env.actions.space=joint", "env.camera.stack=2"]), "actions")
+    assert keep == {"space"}
+    restore_actions(cfg, {"env": {"actions": to_dict(ActionCfg(space="mirrored"))}}, "new/model_1.pt", keep=keep)
+    assert cfg.actions.space == "joint"
+
+
+def test_a_mirrored_run_trains_and_evaluates_with_its_space(tmp_path):
+    """train.py with ``env.actions.space=mirrored``, then evaluate.py on the task's default space: the checkpoint's
+    6-output space is restored (a note says so) and the episodes run."""
+    from conftest import run_script
+
+    run = tmp_path / "run"
+    tiny = ["--task", "thin_obstacle", "--policy", "proprio_mlp", "--device", "cpu", "--num_envs", "4"]
+    r = run_script("train.py", *tiny, "--max_iterations", "1", "--log_dir", str(run), "--set",
+                   "env.camera.enabled=False", "env.actions.space=mirrored", "train.num_steps_per_env=8",
+                   "train.model.proprio_hidden=(32,)", "train.model.head_hidden=(32,)")
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = run_script("evaluate.py", "--checkpoint", str(run), "--task", "thin_obstacle", "--device", "cpu",
+                   "--num_envs", "4", "--episodes", "4", "--out", str(tmp_path / "ev"), "--set",
+                   "env.camera.enabled=False", "env.episode_length=20")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "the action space of the run beside" in r.stdout and "space 'mirrored'" in r.stdout
+    assert (tmp_path / "ev" / "eval.json").exists()

@@ -14,12 +14,11 @@ from ..distributed import Ranks, backend_for, ranks_from_env, setup_rank, shutdo
 from ..errors import UserError
 from ..runner import (
     build_configs,
-    camera_overrides,
     check_log_writer,
     load_into_runner,
     make_env,
     make_runner,
-    restore_camera,
+    restore_policy_interface,
     save_run_config,
     saved_model,
 )
@@ -49,7 +48,8 @@ class TrainingRun:
 
 def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, dict | None]:
     """(path, checkpoint) named by ``--resume`` / ``--checkpoint`` / ``--load_run``, read and checked against this
-    run's policy before the env is built, whose camera becomes the checkpoint's (:func:`restore_camera`); (None,
+    run's policy before the env is built, whose camera and action space become the checkpoint's
+    (:func:`restore_policy_interface`); (None,
     None) for a fresh run."""
     log_root = getattr(args, "log_root", "logs")
     checkpoint = run_checkpoint(getattr(args, "load_run", None), getattr(args, "checkpoint", None), log_root,
@@ -69,7 +69,7 @@ def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, d
     if model is not None and model.activation != train_cfg.model.activation:  # the weights' shapes agree
         raise UserError(f"checkpoint '{path}' was trained with {model.activation} MLPs, this run builds "
                         f"{train_cfg.model.activation}: add --set train.model.activation={model.activation}")
-    restore_camera(env_cfg, saved, path, keep=camera_overrides(args))
+    restore_policy_interface(env_cfg, saved, path, args)
     return path, ckpt
 
 
