@@ -49,8 +49,7 @@ class TrainingRun:
 def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, dict | None]:
     """(path, checkpoint) named by ``--resume`` / ``--checkpoint`` / ``--load_run``, read and checked against this
     run's policy before the env is built, whose camera and action space become the checkpoint's
-    (:func:`restore_policy_interface`); (None,
-    None) for a fresh run."""
+    (:func:`restore_policy_interface`); (None, None) for a fresh run."""
     log_root = getattr(args, "log_root", "logs")
     checkpoint = run_checkpoint(getattr(args, "load_run", None), getattr(args, "checkpoint", None), log_root,
                                 spec.name)
