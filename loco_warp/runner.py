@@ -294,9 +294,10 @@ def camera_overrides(args) -> set[str]:
     return section_overrides(args, "camera")
 
 
-def _restore_section(env_cfg, run_cfg: dict | None, path: str, section: str, skip: set[str], keep: set[str],
+def _restore_section(env_cfg, saved: dict | None, path: str, section: str, skip: set[str], keep: set[str],
                      what: str) -> None:
-    saved = ((run_cfg or {}).get("env") or {}).get(section)
+    """Set each field of ``env_cfg.<section>`` but ``skip`` and ``keep`` from ``saved`` (a run config's
+    ``env.<section>``; a field it lacks takes the field's default); nothing without a saved section."""
     if not isinstance(saved, dict):
         return
     current = getattr(env_cfg, section)
@@ -321,7 +322,8 @@ def restore_camera(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = fr
     a field that config lacks (a run from before the field existed) takes the field's default, which is what such a
     run rendered with. Prints a note naming the fields that changed; nothing happens for a checkpoint without a
     saved camera."""
-    _restore_section(env_cfg, run_cfg, path, "camera", {"enabled"}, set(keep), "camera")
+    saved = ((run_cfg or {}).get("env") or {}).get("camera")
+    _restore_section(env_cfg, saved, path, "camera", {"enabled"}, set(keep), "camera")
 
 
 def restore_actions(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = frozenset()) -> None:
@@ -330,9 +332,8 @@ def restore_actions(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = f
     ``keep`` (set on the command line, ``section_overrides(args, "actions")``) from the saved ``env.actions``; a run
     saved before the field existed drove the joint offsets, the default. Nothing happens without a saved env."""
     env = (run_cfg or {}).get("env")
-    if isinstance(env, dict) and "actions" not in env:  # from before action spaces: the joint offsets
-        run_cfg = {"env": {"actions": {}}}
-    _restore_section(env_cfg, run_cfg, path, "actions", set(), set(keep), "action space")
+    if isinstance(env, dict):  # a run from before action spaces has none saved: the defaults, the joint offsets
+        _restore_section(env_cfg, env.get("actions", {}), path, "actions", set(), set(keep), "action space")
 
 
 def restore_policy_interface(env_cfg, run_cfg: dict | None, path: str, args) -> None:
