@@ -22,8 +22,10 @@ from tasks.thin_obstacle.config import (
     WALL_THICKNESS,
     WALL_X,
     WALL_Y,
+    LayoutPool,
     corridor_layout,
     dart_throwing,
+    layout_pool,
 )
 
 TOL = 1e-4
@@ -170,6 +172,57 @@ def test_dart_throwing_keeps_the_spacing_even_where_points_do_not_fit():
         d = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist")
         pair = ok[:, :, None] & ok[:, None, :] & ~torch.eye(ok.shape[1], dtype=torch.bool)
         assert d[pair].min() >= 1.0
+
+
+def min_spacing(x, y, placed) -> float:
+    p = torch.stack([x, y], dim=-1)
+    d = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist")
+    pair = placed[:, :, None] & placed[:, None, :] & ~torch.eye(placed.shape[1], dtype=torch.bool)
+    return float(d[pair].min())
+
+
+def test_layout_pool_hands_out_mirrored_pool_layouts_and_throws_anew_after_refresh():
+    g = torch.Generator().manual_seed(1)
+    xr, yr = (2.5, 28.5), (-3.0, 3.0)
+    pool = LayoutPool(8, 2)
+    x, y, placed = pool.draw(64, 20, xr, yr, 1.0, 64, "cpu", g)
+    assert x.shape == y.shape == placed.shape == (64, 20) and placed.all()
+    assert min_spacing(x, y, placed) >= 1.0 - 1e-5, "a mirror keeps the spacing"
+    assert (x >= xr[0]).all() and (x <= xr[1]).all() and (y >= yr[0]).all() and (y <= yr[1]).all()
+    # every env's layout is one of the pool's, as thrown or mirrored in x and/or y
+    variants = torch.stack([torch.stack([px, py], -1) for px in (pool.x, 31.0 - pool.x)
+                            for py in (pool.y, -pool.y)], 1)  # [8, 4, 20, 2]
+    got = torch.stack([x, y], -1)[:, None, None]  # [64, 1, 1, 20, 2]
+    match = ((got - variants[None]).abs().amax(dim=(-1, -2)) < 1e-5)  # [64, 8, 4]
+    assert match.flatten(1).any(dim=1).all()
+    assert match.any(dim=1).any(dim=0).all(), "all four mirrors occur"
+    assert len({int(i) for i in match.any(dim=2).float().argmax(dim=1)}) > 4, "layouts picked across the pool"
+    first = pool.x.clone()
+    pool.draw(64, 20, xr, yr, 1.0, 64, "cpu", g)
+    assert torch.equal(pool.x, first), "the second draw of a refresh of 2 takes the same pool"
+    pool.draw(64, 20, xr, yr, 1.0, 64, "cpu", g)
+    assert not torch.equal(pool.x, first), "the third throws it anew"
+    pool.draw(64, 10, xr, yr, 1.0, 64, "cpu", g)
+    assert pool.x.shape == (8, 10), "new settings (e.g. fewer boxes) throw it anew at once"
+    with pytest.raises(ValueError, match="size >= 1"):
+        LayoutPool(0, 1)
+
+
+def test_the_env_keeps_one_pool_and_pool_size_zero_throws_at_every_reset(env):
+    env.restart_all_episodes()
+    pool = layout_pool(env, 4, 24)
+    assert pool.key is not None and pool.x.shape == (4, NUM_BOXES), "the task's default: one layout per env"
+    assert layout_pool(env, 4, 24) is pool
+    mask = torch.ones(4, dtype=torch.bool)
+    draws = pool.draws
+    corridor_layout(env, mask)
+    assert pool.draws == draws + 1
+    corridor_layout(env, mask, pool_size=0)
+    assert pool.draws == draws + 1, "pool_size=0 leaves the pool alone"
+    check_layout(env, NUM_BOXES)
+    with pytest.raises(ValueError, match="pool_size must be >= 0"):
+        corridor_layout(env, mask, pool_size=-1)
+    env.restart_all_episodes()
 
 
 def sensed(env) -> torch.Tensor:

@@ -25,6 +25,7 @@ two fences, always active.
 from __future__ import annotations
 
 import math
+import weakref
 
 import torch
 
@@ -112,7 +113,63 @@ def dart_throwing(num_envs: int, num_points: int, x_range: tuple[float, float], 
     return x, y, placed
 
 
+class LayoutPool:
+    """Box layouts drawn ahead by :func:`dart_throwing`, ``size`` at a time, so that a reset takes one instead of
+    throwing its own: :func:`dart_throwing` is one loop over the 50 points, ~85 torch ops each, ~4,200 of the ~4,900
+    torch ops of a reset of this task, and a rollout resets some env at almost every step
+    (docs/benchmarking.md#where-does-the-collection-go).
+
+    :meth:`draw` gives every env a layout of the pool picked uniformly at random, mirrored at random in x and in y
+    within the field (a mirror keeps every distance, so the spacing holds): each episode's layout has the
+    distribution of a fresh throw. The pool is thrown anew after ``refresh`` draws (a host-side count, no
+    synchronisation) and whenever the layout's settings change (e.g. a density curriculum changes the number of
+    boxes). By default (``corridor_layout``) the pool holds one layout per env and is thrown anew every 24 resets,
+    one PPO iteration's steps at most."""
+
+    def __init__(self, size: int, refresh: int):
+        if size < 1 or refresh < 1:
+            raise ValueError(f"thin_obstacle: the layout pool needs size >= 1 and refresh >= 1, got {size}, {refresh}")
+        self.size, self.refresh = size, refresh
+        self.key = None
+        """Settings of the layouts in the pool (None: none thrown yet)."""
+        self.draws = 0
+        """Draws since the pool was thrown."""
+        self.x = self.y = self.placed = None
+        """``[size, P]`` layouts of the pool (:func:`dart_throwing`'s outputs)."""
+
+    def draw(self, num_envs: int, num_points: int, x_range: tuple[float, float], y_range: tuple[float, float],
+             min_dist: float, candidates: int, device, generator: torch.Generator
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One layout per env, as :func:`dart_throwing` returns them (``x [N, P]``, ``y [N, P]``, ``placed [N, P]``),
+        taken from the pool (thrown first where it is stale)."""
+        key = (num_points, tuple(x_range), tuple(y_range), min_dist, candidates, str(device))
+        if key != self.key or self.draws >= self.refresh:
+            self.x, self.y, self.placed = dart_throwing(self.size, num_points, x_range, y_range, min_dist, candidates,
+                                                        device, generator)
+            self.key, self.draws = key, 0
+        self.draws += 1
+        pick = torch.randint(0, self.size, (num_envs,), device=device, generator=generator)
+        flip = torch.rand(num_envs, 2, 1, device=device, generator=generator) < 0.5  # [N, (x, y), 1]
+        x, y = self.x[pick], self.y[pick]
+        x = torch.where(flip[:, 0], (x_range[0] + x_range[1]) - x, x)
+        y = torch.where(flip[:, 1], (y_range[0] + y_range[1]) - y, y)
+        return x, y, self.placed[pick]
+
+
+_POOLS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""env -> its :class:`LayoutPool` (made at its first reset; gone with the env)."""
+
+
+def layout_pool(env, size: int, refresh: int) -> LayoutPool:
+    """The :class:`LayoutPool` of ``env`` (a new one where the env has none or its size or refresh changed)."""
+    pool = _POOLS.get(env)
+    if pool is None or (pool.size, pool.refresh) != (size, refresh):
+        pool = _POOLS[env] = LayoutPool(size, refresh)
+    return pool
+
+
 def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPACING, candidates: int = 64,
+                    pool_size: int | None = None, pool_refresh: int = 24,
                     wall_y: float = WALL_Y, wall_x: tuple[float, float] = WALL_X,
                     wall_thickness: float = WALL_THICKNESS, wall_height: float = WALL_HEIGHT) -> None:
     """Reset event (``EnvCfg.events["obstacles"]``, in the place of the library's uniform layout): lay out the
@@ -122,7 +179,10 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
       (K - 2))`` are active, their centers drawn by :func:`dart_throwing` in ``ObstacleCfg.x_range`` x ``y_range``
       from the course origin (``env.origin``), every two >= ``min_spacing`` apart [m]; square footprints of
       edge ``ObstacleCfg.thickness`` and height ``ObstacleCfg.height`` (uniform in the ranges), no yaw; they stand
-      on the ground under their center. The other box slots are parked at ``PARK_Z``.
+      on the ground under their center. The other box slots are parked at ``PARK_Z``. The centers come from the
+      env's :class:`LayoutPool` of ``pool_size`` layouts (None: as many as envs), thrown anew every
+      ``pool_refresh`` resets; ``pool_size=0`` throws them at every reset instead (the same distribution per
+      episode, ~7x the torch ops of a reset).
     * Fences, slots ``K-2`` (+y) and ``K-1`` (-y): always active, axis-aligned boxes from ``wall_x[0]`` to
       ``wall_x[1]`` along x, ``wall_thickness`` x ``wall_height`` [m], centered ``wall_y`` to either side of the
       origin.
@@ -153,7 +213,15 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
     active = torch.zeros(n, k, dtype=torch.bool, device=dev)
     n_active = round(env.obstacle_density * num_boxes)
     if n_active > 0:
-        bx, by, placed = dart_throwing(n, n_active, oc.x_range, oc.y_range, min_spacing, candidates, dev, env.gen)
+        size = n if pool_size is None else pool_size
+        if size < 0:
+            raise ValueError(f"thin_obstacle: pool_size must be >= 0 (0: a throw at every reset), got {pool_size}")
+        if size > 0:
+            bx, by, placed = layout_pool(env, size, pool_refresh).draw(
+                n, n_active, oc.x_range, oc.y_range, min_spacing, candidates, dev, env.gen)
+        else:
+            bx, by, placed = dart_throwing(n, n_active, oc.x_range, oc.y_range, min_spacing, candidates, dev,
+                                           env.gen)
         xform[:, :n_active, 0] = torch.where(placed, ox + bx, xform[:, :n_active, 0])
         xform[:, :n_active, 1] = torch.where(placed, oy + by, xform[:, :n_active, 1])
         active[:, :n_active] = placed
@@ -202,7 +270,8 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
         ),
         # in the place of the library's uniform obstacle layout, before domain randomization
         events={"obstacles": EventTerm(func=corridor_layout,
-                                       params={"min_spacing": MIN_SPACING, "candidates": 64})},
+                                       params={"min_spacing": MIN_SPACING, "candidates": 64,
+                                               "pool_size": None, "pool_refresh": 24})},
         proprio="paper",
         camera=reference_camera(),
         spawn_xy_range=SPAWN_XY_RANGE,

@@ -51,6 +51,8 @@ def rollout(task: str):
     cfg.num_envs, cfg.device, cfg.seed = NUM_ENVS, "cpu", SEED
     cfg.camera = CameraCfg()  # the camera both tasks had when the reference was written (thin_obstacle's is now the
     # reference code's; the terms' contract, not the camera, is what the recording pins)
+    if "obstacles" in cfg.events and "pool_size" in cfg.events["obstacles"].params:
+        cfg.events["obstacles"].params["pool_size"] = 0  # boxes thrown at every reset, as when it was written
     env = LocoEnv(cfg, robots.get_robot(cfg.robot))
     g = torch.Generator().manual_seed(7)
     obs = env.get_observations()
