@@ -160,6 +160,14 @@ def test_moving_obstacles_are_refused(env):
         env.cfg.obstacles.speed = speed
 
 
+def min_spacing(x, y, placed) -> float:
+    """Smallest distance between two placed points of one env [m], over all envs (``[N, P]`` inputs)."""
+    p = torch.stack([x, y], dim=-1)
+    d = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist")
+    pair = placed[:, :, None] & placed[:, None, :] & ~torch.eye(placed.shape[1], dtype=torch.bool)
+    return float(d[pair].min())
+
+
 def test_dart_throwing_keeps_the_spacing_even_where_points_do_not_fit():
     g = torch.Generator().manual_seed(0)
     x, y, placed = dart_throwing(256, NUM_BOXES, (2.5, 28.5), (-3.0, 3.0), 1.0, 64, "cpu", g)
@@ -168,17 +176,7 @@ def test_dart_throwing_keeps_the_spacing_even_where_points_do_not_fit():
     sx, sy, splaced = dart_throwing(64, 12, (0.0, 1.5), (0.0, 1.5), 1.0, 64, "cpu", g)
     assert splaced[:, 0].all() and not splaced.all()
     for xx, yy, ok in ((x, y, placed), (sx, sy, splaced)):
-        p = torch.stack([xx, yy], dim=-1)
-        d = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist")
-        pair = ok[:, :, None] & ok[:, None, :] & ~torch.eye(ok.shape[1], dtype=torch.bool)
-        assert d[pair].min() >= 1.0
-
-
-def min_spacing(x, y, placed) -> float:
-    p = torch.stack([x, y], dim=-1)
-    d = torch.cdist(p, p, compute_mode="donot_use_mm_for_euclid_dist")
-    pair = placed[:, :, None] & placed[:, None, :] & ~torch.eye(placed.shape[1], dtype=torch.bool)
-    return float(d[pair].min())
+        assert min_spacing(xx, yy, ok) >= 1.0
 
 
 def test_layout_pool_hands_out_mirrored_pool_layouts_and_throws_anew_after_refresh():
