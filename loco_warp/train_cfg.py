@@ -58,7 +58,8 @@ class ModelCfg:
     d_model: int = 128
     """Token width d."""
     num_tokens: int = 64
-    """Depth tokens per control step: 256 (16x16 patches of 4x4 px), 64 (8x8) or 32 (8x4)."""
+    """Depth tokens per control step: 256 (16x16 patches of 4x4 px), 64 (8x8), 32 (8x4) or 16 (4x4, the reference
+    LocoTransformer's grid; a step's sequence 17 tokens instead of 65: docs/benchmarking.md#how-many-visual-tokens)."""
     proprio_hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of the proprioception MLP (before its projection to d); at least one."""
     head_hidden: tuple[int, ...] = (256, 256)

@@ -25,7 +25,7 @@ from loco_warp.train_cfg import SCAN_IMPLS
 def main() -> None:
     p = Parser(description=__doc__)
     p.add_argument("--policy", default="mamba", help=", ".join(POLICIES))
-    p.add_argument("--tokens", type=int, default=64, choices=[32, 64, 256], help="visual tokens")
+    p.add_argument("--tokens", type=int, default=64, choices=[16, 32, 64, 256], help="visual tokens")
     p.add_argument("--num_envs", type=positive_int, default=None, help="rollout batch (default 4096 GPU, 64 CPU)")
     p.add_argument("--train_trajectories", type=positive_int, default=None,
                    help="trajectories per training mini-batch (default 512 = 12288 samples on GPU, 16 on CPU)")

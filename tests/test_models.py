@@ -339,9 +339,9 @@ def _obs(n, seed=0):
                        "depth": torch.rand(n, 4, 64, 64, generator=g)}, batch_size=[n])
 
 
-def _model(policy="mamba", role="actor", n=4, **kw):
+def _model(policy="mamba", role="actor", n=4, num_tokens=32, **kw):
     # Separate critic: a full TokenModel with a scalar output (the shared value head has tests of its own).
-    actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=False, d_model=32, num_tokens=32,
+    actor_cfg, critic_cfg, _ = model_cfgs(policy, shared_trunk=False, d_model=32, num_tokens=num_tokens,
                                           proprio_hidden=(32,), head_hidden=(32,), **kw)
     cls, cfg = resolve_class(actor_cfg if role == "actor" else critic_cfg)
     groups = {"actor": ["proprio", "depth"], "critic": ["proprio", "depth"]}
@@ -405,6 +405,39 @@ def test_rollout_log_prob_equals_update_log_prob():
         assert (lp - batch.old_actions_log_prob.squeeze(-1)).abs().max() < 1e-4
         v = critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
         assert (v - batch.values).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("num_tokens,grid", [(16, (4, 4)), (32, (8, 4)), (64, (8, 8)), (256, (16, 16))])
+def test_depth_tokens_tile_the_image_row_major(num_tokens, grid):
+    """Tokens ``[B, T, d]``, row-major over the grid: a change in the image's top-left corner (10 x 10 px, inside the
+    first patch's receptive field and outside its neighbours') moves the first token only."""
+    from loco_warp.models import DepthTokenizer
+
+    torch.manual_seed(0)
+    enc = DepthTokenizer(4, 8, num_tokens)
+    depth = torch.rand(2, 4, 64, 64)
+    tokens = enc(depth)
+    assert tokens.shape == (2, num_tokens, 8) and grid[0] * grid[1] == num_tokens
+    moved = depth.clone()
+    moved[:, :, :10, :10] = torch.rand(2, 4, 10, 10)
+    changed = (enc(moved) - tokens).abs().amax(dim=(0, 2)) > 0
+    if num_tokens == 16:  # one 16 x 16 px patch holds the whole corner
+        assert changed.tolist() == [True] + [False] * 15
+    assert changed[0] and not changed[-1]
+
+
+def test_the_reference_grid_of_16_tokens_runs_rollout_and_update_alike():
+    """The 4x4 grid (17 tokens a step with the proprio token) carries state over steps as one call over them does."""
+    torch.manual_seed(0)
+    m = _model("mamba", n=3, num_tokens=16)
+    obs = [_obs(3, s) for s in range(4)]
+    with torch.inference_mode():
+        steps = torch.stack([m(o) for o in obs])  # [T, N, 12], state carried from step to step
+    m.reset(torch.ones(3, dtype=torch.bool))
+    seq = TensorDict({k: torch.stack([o[k] for o in obs]) for k in ("proprio", "depth")}, batch_size=[4, 3])
+    whole = m(seq, masks=torch.ones(4, 3, dtype=torch.bool), hidden_state=m.get_hidden_state())
+    assert whole.shape == (4, 3, 12)
+    assert (whole - steps).abs().max() < 1e-4
 
 
 def test_tanh_gaussian_log_prob_matches_monte_carlo():

@@ -118,7 +118,7 @@ def test_wrong_types(assignment, needles):
     ("env.actions.half_range=(0.05, -0.5, 0.5)", ["env.actions.half_range", ">= 0"]),
     ("env.faults.overflow_envs=(64,)", ["env.faults.overflow_envs", "num_envs (64)", "64"]),
     ("train.model.d_model=0", ["train.model.d_model", ">= 1", "0"]),
-    ("train.model.num_tokens=48", ["train.model.num_tokens", "32, 64, 256", "48"]),
+    ("train.model.num_tokens=48", ["train.model.num_tokens", "16, 32, 64, 256", "48"]),
     ("train.model.head_hidden=(0,)", ["train.model.head_hidden", ">= 1", "(0,)"]),
     ("train.model.proprio_hidden=()", ["train.model.proprio_hidden", "at least one", "()"]),
     ("train.model.activation=tanh", ["train.model.activation", "elu, relu", "'tanh'"]),

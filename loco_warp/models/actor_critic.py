@@ -46,10 +46,11 @@ def _mlp(sizes, act=nn.ELU, last_act=True) -> nn.Sequential:
 class DepthTokenizer(nn.Module):
     """Compact CNN that turns a ``[B, C, 64, 64]`` depth stack into ``num_tokens`` tokens of width d.
 
-    Grids: 256 tokens = 16x16 (P = 4), 64 = 8x8 (P = 8), 32 = 8x4 (P = 8 x 16).
+    Grids: 256 tokens = 16x16 (P = 4), 64 = 8x8 (P = 8), 32 = 8x4 (P = 8 x 16), 16 = 4x4 (P = 16: the grid of the
+    reference LocoTransformer's visual tokens, whose CNN ends on a 4x4 map).
     """
 
-    GRIDS = {256: (16, 16), 64: (8, 8), 32: (8, 4)}
+    GRIDS = {256: (16, 16), 64: (8, 8), 32: (8, 4), 16: (4, 4)}
 
     def __init__(self, in_channels: int, d_model: int, num_tokens: int = 64, image_hw=(64, 64)):
         super().__init__()
