@@ -207,7 +207,9 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
     xform, half = env.sim.obstacle_state()  # [N, K, 7] (pos, quat xyzw), [N, K, 3]: copies
     edge, height = env.uniform(oc.thickness, n, num_boxes), env.uniform(oc.height, n, num_boxes)
     half[:, :num_boxes] = 0.5 * torch.stack([edge, edge, height], dim=-1)
-    xform[..., 3:] = torch.tensor([0.0, 0.0, 0.0, 1.0], device=dev)  # no yaw, boxes and walls
+    # Scalar fills below, not torch.tensor(list, device): a host -> device copy waits for the GPU's queue.
+    xform[..., 3:6] = 0.0  # quaternion (x, y, z, w) = (0, 0, 0, 1): no yaw, boxes and walls
+    xform[..., 6] = 1.0
     ox, oy = env.origin[:, 0:1], env.origin[:, 1:2]  # [N, 1] course origin [m]
 
     active = torch.zeros(n, k, dtype=torch.bool, device=dev)
@@ -226,11 +228,12 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
         xform[:, :n_active, 1] = torch.where(placed, oy + by, xform[:, :n_active, 1])
         active[:, :n_active] = placed
 
-    side = torch.tensor([1.0, -1.0], device=dev)  # slot K-2 at +y, slot K-1 at -y
     xform[:, num_boxes:, 0] = ox + 0.5 * (wall_x[0] + wall_x[1])
-    xform[:, num_boxes:, 1] = oy + wall_y * side
-    length = wall_x[1] - wall_x[0]
-    half[:, num_boxes:] = torch.tensor([0.5 * length, 0.5 * wall_thickness, 0.5 * wall_height], device=dev)
+    xform[:, num_boxes, 1] = oy[:, 0] + wall_y  # slot K-2 at +y
+    xform[:, num_boxes + 1, 1] = oy[:, 0] - wall_y  # slot K-1 at -y
+    half[:, num_boxes:, 0] = 0.5 * (wall_x[1] - wall_x[0])
+    half[:, num_boxes:, 1] = 0.5 * wall_thickness
+    half[:, num_boxes:, 2] = 0.5 * wall_height
     active[:, num_boxes:] = True
 
     ground = env.terrain.height_at(xform[..., :2].reshape(-1, 2)).view(n, k)
