@@ -419,6 +419,10 @@ class EnvCfg:
     spawn_xy_range: float = 0.0
     """The robot spawns at the env origin shifted by U(-r, r) in x and in y [m] (the reference code's 1 m);
     distances are measured from the spawn point, obstacle layouts from the origin."""
+    spawn_footprint: float = 0.3
+    """Half extent of the square around the spawn point [m] whose highest ground the base spawns above (plus the
+    robot's ``init_base_height``): on rough ground no foot or leg starts inside a block higher than the one under
+    the spawn point (docs/design.md#spawning-on-rough-ground). 0: the ground under the spawn point."""
     spawn_yaw_range: float = 0.1
     """Initial yaw in [-range, range] [rad]."""
     init_joint_noise: float = 0.05

@@ -404,7 +404,8 @@ class LocoEnv(VecEnv):
         spawn = self.origin.clone()
         if r > 0.0:
             spawn[:, :2] += (torch.rand(n, 2, device=dev, generator=g) * 2 - 1) * r
-            spawn[:, 2] = self.terrain.height_at(spawn[:, :2])
+        if not self.terrain.flat:
+            spawn[:, 2] = self.terrain.max_height_near(spawn[:, :2], self.cfg.spawn_footprint)
         self.spawn_pos = torch.where(mask[:, None], spawn, self.spawn_pos)
 
         self.sim.reset_worlds(mask)

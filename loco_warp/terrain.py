@@ -9,6 +9,8 @@ hulls). Cost at 4096 envs is independent of the env count: one heightfield of
 
 from __future__ import annotations
 
+import math
+
 import newton
 import numpy as np
 import torch
@@ -96,6 +98,17 @@ class Terrain:
         x = self.x0 + col.float() * self.length + 1.0
         y = self.y0 + (row.float() + 0.5) * self.width
         return torch.stack([x, y], dim=-1)
+
+    def max_height_near(self, xy: torch.Tensor, half_extent: float) -> torch.Tensor:
+        """Highest ground [m] under the squares ``xy +- half_extent`` [m] around points ``[M, 2]``: the heightfield
+        samples nearest to the square's points (as :meth:`height_at`; 0 off the heightfield), which it visits at most
+        one cell apart. ``half_extent`` 0: :meth:`height_at`."""
+        if self.flat or half_extent <= 0.0:
+            return self.height_at(xy)
+        k = 2 * math.ceil(half_extent / self.cell) + 1  # samples per side
+        side = torch.linspace(-half_extent, half_extent, k, device=xy.device)
+        offsets = torch.stack(torch.meshgrid(side, side, indexing="ij"), dim=-1).view(1, -1, 2)  # [1, k * k, 2]
+        return self.height_at((xy[:, None, :] + offsets).view(-1, 2)).view(xy.shape[0], -1).amax(dim=1)
 
     def height_at(self, xy: torch.Tensor) -> torch.Tensor:
         """Ground height [m] under points ``[M, 2]`` (nearest sample; 0 off the heightfield)."""

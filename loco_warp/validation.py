@@ -164,6 +164,7 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     ActionCfg: {"space": OneOf(_action_spaces), "half_range": NON_NEGATIVE},
     EnvCfg: {"num_envs": AT_LEAST_ONE, "episode_length": AT_LEAST_ONE, "steps_per_iteration": AT_LEAST_ONE,
              "spawn_yaw_range": NON_NEGATIVE, "init_joint_noise": NON_NEGATIVE, "spawn_xy_range": NON_NEGATIVE,
+             "spawn_footprint": NON_NEGATIVE,
              "reward_preset": OneOf(_reward_presets), "proprio": OneOf(_proprio_sets)},
     PPOCfg: {"gamma": UNIT_OPEN_LO, "lam": UNIT_OPEN_LO, "clip_param": POSITIVE, "entropy_coef": NON_NEGATIVE,
              "learning_rate": POSITIVE, "num_learning_epochs": AT_LEAST_ONE, "mini_batch_size": AT_LEAST_ONE,

@@ -119,8 +119,36 @@ def test_thin_obstacle_rugged_is_the_paper_course_on_blocks():
     env = make_env("thin_obstacle_rugged", 2, domain_rand__enabled=False)
     h = env.terrain.heights
     assert h.max() > 0.08 and h.max() <= 0.10 + 1e-6 and h.min() >= 0.0, "blocks 0-10 cm"
-    assert torch.allclose(env.spawn_pos[:, 2], env.terrain.height_at(env.spawn_pos[:, :2]))
+    foot = env.terrain.max_height_near(env.spawn_pos[:, :2], env.cfg.spawn_footprint)
+    assert torch.allclose(env.spawn_pos[:, 2], foot), "the base spawns above the highest block of its footprint"
+    assert (foot >= env.terrain.height_at(env.spawn_pos[:, :2])).all()
     xf, half = env.sim.obstacle_state()
     ground = env.terrain.height_at(xf[:, :NUM_BOXES, :2].reshape(-1, 2)).view(2, NUM_BOXES)
     assert torch.allclose(xf[:, :NUM_BOXES, 2] - half[:, :NUM_BOXES, 2], ground), "boxes stand on the blocks"
     assert env.cfg.proprio == "paper" and abs(env.control_dt - 0.04) < 1e-9
+
+
+def test_max_height_near_is_the_highest_sample_of_the_square():
+    env = make_env("thin_obstacle_rugged", 2, domain_rand__enabled=False, camera__enabled=False)
+    t = env.terrain
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand(20, 2, generator=g) * torch.tensor([20.0, 5.0]) + torch.tensor([0.0, -2.5])
+    got = t.max_height_near(xy, 0.3)
+    h = t.heights_np
+    for (x, y), m in zip(xy.tolist(), got.tolist(), strict=True):  # brute force: the samples nearest the square
+        ix0, ix1 = round((x - 0.3 - t.x0) / t.cell), round((x + 0.3 - t.x0) / t.cell)
+        iy0, iy1 = round((y - 0.3 - t.y0) / t.cell), round((y + 0.3 - t.y0) / t.cell)
+        assert abs(m - float(h[iy0 : iy1 + 1, ix0 : ix1 + 1].max())) < 1e-6
+    assert torch.equal(t.max_height_near(xy, 0.0), t.height_at(xy))
+
+
+def test_no_robot_starts_inside_the_blocks():
+    """Standing in the default pose just after a reset on the blocks: no fall in the first 5 control steps (with the
+    base placed over the ground under the spawn point alone, legs started inside higher blocks and the contact
+    solver threw robots over at once)."""
+    env = make_env("thin_obstacle_rugged", 16, camera__enabled=False)
+    fell = torch.zeros(16, dtype=torch.bool)
+    for _ in range(5):
+        env.step(torch.zeros(16, env.num_actions))
+        fell |= env.term_fall
+    assert not fell.any(), fell.nonzero().flatten().tolist()
