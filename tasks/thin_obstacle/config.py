@@ -115,9 +115,8 @@ def dart_throwing(num_envs: int, num_points: int, x_range: tuple[float, float], 
 
 class LayoutPool:
     """Box layouts drawn ahead by :func:`dart_throwing`, ``size`` at a time, so that a reset takes one instead of
-    throwing its own: :func:`dart_throwing` is one loop over the 50 points, ~85 torch ops each, ~4,200 of the ~4,900
-    torch ops of a reset of this task, and a rollout resets some env at almost every step
-    (docs/benchmarking.md#where-does-the-collection-go).
+    throwing its own: :func:`dart_throwing` loops over the boxes in small torch ops, most of a reset's launches,
+    and a rollout resets some env at almost every step (docs/benchmarking.md#where-does-the-collection-go).
 
     :meth:`draw` gives every env a layout of the pool picked uniformly at random, mirrored at random in x and in y
     within the field (a mirror keeps every distance, so the spacing holds): each episode's layout has the
@@ -182,7 +181,7 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
       on the ground under their center. The other box slots are parked at ``PARK_Z``. The centers come from the
       env's :class:`LayoutPool` of ``pool_size`` layouts (None: as many as envs), thrown anew every
       ``pool_refresh`` resets; ``pool_size=0`` throws them at every reset instead (the same distribution per
-      episode, ~7x the torch ops of a reset).
+      episode, several times the torch ops of a reset).
     * Fences, slots ``K-2`` (+y) and ``K-1`` (-y): always active, axis-aligned boxes from ``wall_x[0]`` to
       ``wall_x[1]`` along x, ``wall_thickness`` x ``wall_height`` [m], centered ``wall_y`` to either side of the
       origin.
