@@ -105,3 +105,16 @@ def test_benchmark_times_the_iteration_per_process_count_on_cpu():
 def test_benchmark_ranks_must_be_counts():
     r = run_script("benchmark.py", "--device", "cpu", "--ranks", "1,x")
     assert_one_line_error(r, "--ranks expects comma-separated process counts")
+
+
+def test_a_failed_torchrun_is_reported_by_its_ranks_words_not_its_report_box():
+    from loco_warp.commands.benchmark import _root_cause
+
+    stderr = ("terminate called without an active exception\n"
+              "E1224 09:04:25.115000 5591 api.py:1002] failed (exitcode: -6) local_rank: 1\n"
+              "Traceback (most recent call last):\n  File \"run.py\", line 1032, in <module>\n"
+              "torch.distributed.elastic.multiprocessing.errors.ChildFailedError: \n"
+              "======================================================\nscripts/benchmark.py FAILED\n")
+    assert _root_cause(stderr) == "terminate called without an active exception"
+    assert _root_cause("ValueError: bad\n") == "ValueError: bad"
+    assert _root_cause("") == "(no output)"

@@ -15,7 +15,7 @@ import warp as wp
 
 from ..benchmarks import compare_levers, format_table, parse_levers
 from ..config import to_dict
-from ..distributed import ranks_from_env, setup_rank
+from ..distributed import ranks_from_env, setup_rank, shutdown_process_group
 from ..env import resolve_device
 from ..errors import TrainingError, UserError
 from ..runner import build_configs, make_env, make_runner
@@ -69,7 +69,11 @@ def run(args) -> None:
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
     if args.ppo_only:
-        ppo_only(env_cfg, train_cfg, args, ranks)
+        try:
+            ppo_only(env_cfg, train_cfg, args, ranks)
+        finally:
+            if ranks is not None:
+                shutdown_process_group()  # a gloo group left to the teardown can abort a rank after its work
         return
     t0 = time.perf_counter()
     env = make_env(env_cfg)
@@ -202,6 +206,16 @@ def compare(args) -> None:
                             + ("" if result["levers"] else "; nothing was timed"))
 
 
+def _root_cause(stderr: str) -> str:
+    """The line of a failed run's stderr that says why: for torchrun, the ranks' last words before its own failure
+    report (a ``=====`` box naming signals and pids), else the last non-empty line."""
+    lines = stderr.splitlines()
+    report = next((i for i, ln in enumerate(lines) if "ChildFailedError" in ln), len(lines))
+    lines = [ln.strip() for ln in lines[:report]
+             if ln.strip() and not ln.startswith((" ", "Traceback", "W1", "E1", "I1"))]  # torchrun's log lines
+    return lines[-1] if lines else "(no output)"
+
+
 def scaling(args) -> None:
     """``--ranks``: the PPO iteration with 1 process, then under torchrun for each K, in this one call."""
     import subprocess
@@ -235,7 +249,7 @@ def scaling(args) -> None:
         r = subprocess.run(cmd, capture_output=True, text=True, env=env)
         lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
         if r.returncode != 0 or not lines:
-            tail = (r.stderr.strip().splitlines() or ["(no output)"])[-1]
+            tail = _root_cause(r.stderr)
             raise UserError(f"the {k}-process benchmark failed (exit {r.returncode}): {tail}")
         results.append(json.loads(lines[-1]))
     base = results[0]["env_steps_per_s"]
