@@ -113,6 +113,7 @@ class LocoEnv(VecEnv):
         self.episode_return = torch.zeros(n, device=dev)
         self.collisions = torch.zeros(n, device=dev)  # steps of the episode with a collision, the paper's count
         self.collisions_force = torch.zeros(n, device=dev)  # steps of the episode with obstacle force > threshold
+        self.heading_sum = torch.zeros(n, device=dev)  # sum over the episode's steps of |heading| [rad]
         self.contact_steps = torch.zeros(n, dtype=torch.long, device=dev)  # consecutive steps in obstacle contact
         self.contact_start_x = torch.zeros(n, device=dev)  # base x where the current obstacle contact began [m]
         self.obstacle_force = torch.zeros(n, device=dev)  # robot-obstacle contact force of the last step [N]
@@ -182,6 +183,7 @@ class LocoEnv(VecEnv):
         bad = self._check_state()
         self.nan_resets_total += bad.sum()
         self._update_contacts()
+        self.heading_sum += self.heading.abs()
         terminated, truncated = self._check_terminations(bad)
         rewards = self._compute_rewards(bad)
         self.episode_return += rewards
@@ -246,6 +248,12 @@ class LocoEnv(VecEnv):
     def base_height(self) -> torch.Tensor:
         """Base height above the ground under it [m]."""
         return self.base_pos[:, 2] - self.terrain.height_at(self.base_pos[:, :2])
+
+    @property
+    def heading(self) -> torch.Tensor:
+        """Yaw of the base from the task's +x direction, ``[N]`` in (-pi, pi] [rad] (the Z-Y-X Euler yaw)."""
+        x, y, z, w = torch.nan_to_num(self.base_quat).unbind(-1)
+        return torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
     @property
     def base_tilt(self) -> torch.Tensor:
@@ -331,6 +339,7 @@ class LocoEnv(VecEnv):
         log["distance"] = mean(self.progress)
         log["collisions"] = mean(self.collisions)
         log["collisions_force"] = mean(self.collisions_force)
+        log["heading"] = mean(self.heading_deg())
         log["length_incl_random_start"] = mean(self.episode_length_buf.float())  # rsl-rl logs the true length
         for name, s in self.episode_sums.items():
             log[f"rew_{name}"] = mean(s)
@@ -349,6 +358,7 @@ class LocoEnv(VecEnv):
             "distance": self.progress.clone(),
             "collisions": self.collisions.clone(),
             "collisions_force": self.collisions_force.clone(),
+            "heading": self.heading_deg(),
             "length": self.episode_length_buf.clone(),
             "fall": self.term_fall.clone(),
             "stuck": self.term_stuck.clone(),
@@ -359,6 +369,11 @@ class LocoEnv(VecEnv):
             self.extras["episodes"].setdefault(name, ended.clone())
         if not self.terrain.flat:
             log["terrain_level"] = self.tile_row.float().mean()
+
+    def heading_deg(self) -> torch.Tensor:
+        """``[N]``: the mean |heading| over the episode's control steps so far [deg] (how far off the course's
+        direction the robot walked; 0 before the first step)."""
+        return torch.rad2deg(self.heading_sum / self.episode_length_buf.clamp(min=1))
 
     def _met_obstacle(self) -> torch.Tensor:
         """``[N]`` bool: the episode reached an obstacle -- it touched one (force above the collision threshold), or
@@ -436,6 +451,7 @@ class LocoEnv(VecEnv):
             self.episode_sums[name] = torch.where(mask, zero, self.episode_sums[name])
         self.collisions = torch.where(mask, zero, self.collisions)
         self.collisions_force = torch.where(mask, zero, self.collisions_force)
+        self.heading_sum = torch.where(mask, zero, self.heading_sum)
         self.solver_limit_steps = torch.where(mask, zero, self.solver_limit_steps)
         self.contact_steps = torch.where(mask, torch.zeros_like(self.contact_steps), self.contact_steps)
         self.actions = torch.where(m, torch.zeros_like(self.actions), self.actions)

@@ -34,6 +34,8 @@ METRICS = {
                   "before it, and eval.json files written by them, counted obstacle contact force > 1 N here)",
     "collisions_force": "control steps with robot-obstacle contact force > 1 N per episode, over episodes that met "
                         "an obstacle (optional: only where the env reports it)",
+    "heading": "mean |yaw| from the task's +x direction over the episode's control steps [deg] (how far off the "
+               "course the robot walked; optional: only where the env reports it)",
     "fall": "fall rate (episodes ended by a fall)",
     "speed": "mean forward speed, distance / (length * control_dt) [m/s]",
     "length": "episode length [control steps]",
@@ -49,6 +51,7 @@ TABLE_COLUMNS = {
     "distance": "distance [m]",
     "collisions": "collisions / ep (met)",
     "collisions_force": "collisions F>1N / ep (met)",
+    "heading": "|heading| [deg]",
     "fall": "fall rate",
     "speed": "speed [m/s]",
     "length": "length [steps]",
@@ -61,7 +64,7 @@ RATES = ("fall", "met_obstacle", "stuck", "time_out", "nan")
 MET_ONLY = ("collisions", "collisions_force")
 """Metrics averaged over the episodes that met an obstacle only."""
 
-OPTIONAL = ("collisions_force",)
+OPTIONAL = ("collisions_force", "heading")
 """Metrics an env may not report: left out of summaries and tables where absent."""
 
 

@@ -211,7 +211,8 @@ def default_terminations(tc) -> dict:
     }
 
 
-EPISODE_KEYS = ("done", "return", "distance", "collisions", "collisions_force", "length", "nan", "met_obstacle")
+EPISODE_KEYS = ("done", "return", "distance", "collisions", "collisions_force", "heading", "length", "nan",
+                "met_obstacle")
 """Keys of ``extras["episodes"]`` that are not termination terms (a term may not take one of these names)."""
 
 

@@ -120,6 +120,22 @@ def test_a_fall_terminates_and_a_time_out_truncates(plain_env):
     assert (env.episode_length_buf[:2] == 0).all()
 
 
+
+def test_the_episode_heading_is_the_mean_absolute_yaw_of_its_steps():
+    from loco_warp.math_utils import yaw_quat
+
+    env = make_env("thin_walls", 4, camera__enabled=False, domain_rand__enabled=False, episode_length=4)
+    yaw = torch.tensor([0.0, math.pi / 2, -math.pi / 4, 3.0])
+    env.sim.joint_q[:, 3:7] = yaw_quat(yaw)  # standing, turned; nothing turns them in 4 steps
+    for _ in range(3):
+        env.step(torch.zeros(4, 12))
+    _, _, dones, extras = env.step(torch.zeros(4, 12))  # the time-out
+    assert dones.all()
+    heading = extras["episodes"]["heading"]
+    assert heading.tolist() == pytest.approx([0.0, 90.0, 45.0, math.degrees(3.0)], abs=2.0)
+    assert float(extras["log"]["heading"]) == pytest.approx(float(heading.mean()), abs=1e-4)
+    assert (env.heading_sum == 0).all() and (env.episode_length_buf == 0).all()  # the new episodes start empty
+
 def out_of_bounds(env, max_lateral: float) -> torch.Tensor:
     return (env.base_pos[:, 1] - env.origin[:, 1]).abs() > max_lateral
 
