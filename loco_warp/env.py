@@ -326,47 +326,52 @@ class LocoEnv(VecEnv):
         return total
 
     def _log_episodes(self, dones: torch.Tensor, bad: torch.Tensor) -> None:
+        """``extras["log"]``: the means over the episodes ending at this step (0-dim tensors), and
+        ``extras["episodes"]``: their per-env values. The float metrics go through one stacked ``[M, N]`` tensor
+        and the termination flags through one ``[T, N]`` one: a handful of kernels instead of a few per metric (this
+        runs at almost every rollout step)."""
         cnt = dones.float().sum().clamp(min=1.0)
         # Episode metrics average over episodes that ended normally: a NaN/overflow env's state is garbage.
         d = (dones & ~bad).float()
         cnt_valid = d.sum().clamp(min=1.0)
-
-        def mean(x):
-            return (torch.nan_to_num(x, 0.0, 0.0, 0.0) * d).sum() / cnt_valid
+        length = self.episode_length_buf.float()
+        per_step = self.solver_limit_steps / length.clamp(min=1.0)  # share of the steps at the solver's limit
+        metrics = {"return": self.episode_return, "distance": self.progress, "collisions": self.collisions,
+                   "collisions_force": self.collisions_force, "heading": self.heading_deg(),
+                   "length_incl_random_start": length,  # rsl-rl logs the true length
+                   **{f"rew_{name}": s for name, s in self.episode_sums.items()},
+                   "solver_iteration_limit": per_step}
+        values = torch.stack(list(metrics.values()))  # [M, N], a copy of the env's state
+        means = (torch.nan_to_num(values, 0.0, 0.0, 0.0) * d).sum(dim=1) / cnt_valid
+        flags = {"fall": self.term_fall, "stuck": self.term_stuck, "nan": bad,
+                 **{name: ended for name, ended in self.term_dones.items() if name not in ("fall", "stuck")}}
+        ended = torch.stack(list(flags.values()))  # [T, N] bool, a copy
+        shares = (ended & dones).float().sum(dim=1) / cnt  # share of the ended episodes
 
         log = self.extras["log"]
-        log["return"] = mean(self.episode_return)
-        log["distance"] = mean(self.progress)
-        log["collisions"] = mean(self.collisions)
-        log["collisions_force"] = mean(self.collisions_force)
-        log["heading"] = mean(self.heading_deg())
-        log["length_incl_random_start"] = mean(self.episode_length_buf.float())  # rsl-rl logs the true length
-        for name, s in self.episode_sums.items():
-            log[f"rew_{name}"] = mean(s)
-        for name, ended in {"fall": self.term_fall, "stuck": self.term_stuck, **self.term_dones}.items():
-            log[f"term_{name}"] = (ended & dones).float().sum() / cnt  # share of the ended episodes
+        mean_of = dict(zip(metrics, means.unbind(), strict=True))
+        share_of = dict(zip(flags, shares.unbind(), strict=True))
+        for name in list(metrics)[:-1]:
+            log[name] = mean_of[name]
+        for name in ("fall", "stuck", *self.term_dones):
+            log[f"term_{name}"] = share_of[name]
         log["nan_resets"] = bad.float().sum()
-        # share of the episode's steps in which the solver stopped at its iteration limit
-        log["solver_iteration_limit"] = mean(self.solver_limit_steps / self.episode_length_buf.clamp(min=1))
+        log["solver_iteration_limit"] = mean_of["solver_iteration_limit"]
         log["obstacle_density"] = torch.tensor(self.obstacle_density)
         # Per-env values at this step, ``[N]`` each; entries where ``done`` is set end an episode (play.py
-        # aggregates these). Copies with a mask rather than boolean indexing: indexing would sync the host
-        # three more times per step during training, where nobody reads them.
+        # aggregates these). Rows of the stacked copies, not boolean indexing: indexing would sync the host three
+        # more times per step during training, where nobody reads them.
+        rows = dict(zip(metrics, values.unbind(), strict=True))
+        flag_rows = dict(zip(flags, ended.unbind(), strict=True))
         self.extras["episodes"] = {
             "done": dones,
-            "return": self.episode_return.clone(),
-            "distance": self.progress.clone(),
-            "collisions": self.collisions.clone(),
-            "collisions_force": self.collisions_force.clone(),
-            "heading": self.heading_deg(),
+            **{k: rows[k] for k in ("return", "distance", "collisions", "collisions_force", "heading")},
             "length": self.episode_length_buf.clone(),
-            "fall": self.term_fall.clone(),
-            "stuck": self.term_stuck.clone(),
-            "nan": bad.clone(),
+            **{k: flag_rows[k] for k in ("fall", "stuck", "nan")},
             "met_obstacle": self._met_obstacle(),
         }
-        for name, ended in self.term_dones.items():  # one flag per termination term ("fall" and "stuck" above)
-            self.extras["episodes"].setdefault(name, ended.clone())
+        for name in self.term_dones:  # one flag per termination term ("fall" and "stuck" above)
+            self.extras["episodes"].setdefault(name, flag_rows[name])
         if not self.terrain.flat:
             log["terrain_level"] = self.tile_row.float().mean()
 

@@ -51,7 +51,7 @@ TABLE_COLUMNS = {
     "distance": "distance [m]",
     "collisions": "collisions / ep (met)",
     "collisions_force": "collisions F>1N / ep (met)",
-    "heading": "|heading| [deg]",
+    "heading": "heading error [deg]",
     "fall": "fall rate",
     "speed": "speed [m/s]",
     "length": "length [steps]",

@@ -279,6 +279,11 @@ class Simulation:
         self._body_mass = wp.to_torch(model.body_mass).view(n, b)
         self._body_inertia = wp.to_torch(model.body_inertia).view(n, b, 3, 3)
         self._shape_mu = wp.to_torch(model.shape_material_mu)
+        # Slices, not index lists: a list index is a host -> device copy at every write (the actuated dofs and the
+        # robot's shapes are contiguous in every world: checked above, and robot_shape_idx is built so).
+        dofs = slice(self.qd_idx[0], self.qd_idx[-1] + 1)
+        self._dof_ke, self._dof_kd = self._dof_ke_full[:, dofs], self._dof_kd_full[:, dofs]
+        self._robot_mu = self._shape_mu[: n * self.shapes_per_world].view(n, -1)[:, : self.robot_shapes_per_world]
         self.nominal_mass = self._body_mass.clone()
         self.nominal_inertia = self._body_inertia.clone()
 
@@ -443,13 +448,10 @@ class Simulation:
         Mass and inertia make the solver recompute its mass-dependent constants for all worlds (set_const), the
         costly part."""
         m = mask[:, None]
-        d = self.qd_idx
-        self._dof_ke_full[:, d] = torch.where(m, kp, self._dof_ke_full[:, d])
-        self._dof_kd_full[:, d] = torch.where(m, kd, self._dof_kd_full[:, d])
-        self._effort_full[:, d] = torch.where(m, effort, self._effort_full[:, d])
-        rs = self.robot_shape_idx
-        mu = friction[:, None].expand_as(rs).to(self._shape_mu.dtype)
-        self._shape_mu[rs] = torch.where(m, mu, self._shape_mu[rs])
+        self._dof_ke.copy_(torch.where(m, kp, self._dof_ke))
+        self._dof_kd.copy_(torch.where(m, kd, self._dof_kd))
+        self.torque_limit.copy_(torch.where(m, effort, self.torque_limit))
+        self._robot_mu.copy_(torch.where(m, friction[:, None].to(self._robot_mu.dtype), self._robot_mu))
         flags = newton.ModelFlags.SHAPE_PROPERTIES | newton.ModelFlags.JOINT_DOF_FORCE_PROPERTIES
         if inertial:
             self._body_mass[:] = torch.where(m, self.nominal_mass * mass_scale, self._body_mass)

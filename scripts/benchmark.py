@@ -30,6 +30,14 @@ times ``--iterations`` PPO iterations of every lever (presets in ``loco_warp.ben
 ``--lever NAME=PATH=VALUE;PATH=VALUE``), one warm-up each, interleaved in rounds, and prints a markdown table:
 iteration, collection and update seconds, the phases' shares, env-steps/s and the speed-up over the first lever
 (``--json PATH`` writes the figures too). ``--compare`` times only PPO iterations (``--ppo_only`` is implied).
+
+Torch ops of the env step (docs/benchmarking.md#where-does-the-collection-go), on any device, no timing:
+
+    python scripts/benchmark.py --task thin_obstacle --num_envs 16 --device cpu --count_ops
+
+counts the top-level torch ops of one env step without and one with a reset, by env method and reset event, and
+the host-to-device copies among them (loco_warp/op_count.py): at a thousand envs on a GPU most of them are
+launch-bound kernels.
 """
 
 from __future__ import annotations
@@ -47,6 +55,8 @@ def main() -> None:
     p.add_argument("--iterations", type=positive_int, default=None, help="timed PPO iterations (default 2 GPU, 1 CPU)")
     p.add_argument("--skip_ppo", action="store_true", help="skip the PPO-iteration measurement")
     p.add_argument("--profile", action="store_true", help="print the top kernels of one env step + policy")
+    p.add_argument("--count_ops", action="store_true",
+                   help="count the torch ops of one env step without and with a reset, by part (no timing)")
     p.add_argument("--ranks", default=None, metavar="K,K,...",
                    help="scaling over processes: time the PPO iteration with 1 process and under torchrun with K "
                         "(one per GPU) for each K, e.g. 1,2,4")

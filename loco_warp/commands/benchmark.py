@@ -68,6 +68,9 @@ def run(args) -> None:
     _, env_cfg, train_cfg = build_configs(args)
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
+    if args.count_ops:
+        count_ops(env_cfg)
+        return
     if args.ppo_only:
         try:
             ppo_only(env_cfg, train_cfg, args, ranks)
@@ -154,6 +157,18 @@ def run(args) -> None:
         "ms_per_call": {k: round(v[1], 3) for k, v in rows.items()},
         "ppo_iteration_share_of_physics_depth": None if share is None else round(share, 4),
     }))
+
+
+def count_ops(env_cfg) -> None:
+    """``--count_ops``: the torch ops of one env step without and with a reset, by part (loco_warp/op_count.py),
+    as a table and one JSON line."""
+    from ..op_count import format_op_counts, step_op_counts
+
+    env = make_env(env_cfg)
+    counts = step_op_counts(env)
+    print(f"\n{env_cfg.task} | {env.num_envs} envs | {env.device} | top-level torch ops of one env step")
+    print(format_op_counts(counts))
+    print(json.dumps({"task": env_cfg.task, "num_envs": env.num_envs, "device": env.device, "op_counts": counts}))
 
 
 def ppo_only(env_cfg, train_cfg, args, ranks) -> None:

@@ -1,0 +1,109 @@
+"""Torch ops of one env step, by part: ``scripts/benchmark.py --count_ops``
+(docs/benchmarking.md#where-does-the-collection-go).
+
+On a GPU at a thousand envs most torch ops of the env step are tiny kernels whose cost is their launch, so the
+number of ops is what the step's torch work costs, whatever the device; it is exact and the same on the CPU, where
+it can be counted without a GPU. Counted with torch's profiler: the top-level ``aten::`` ops (not the ones an op
+calls inside), each credited to the innermost env method or event it ran in (:data:`PARTS`, the reset events by
+function name; the rest of :meth:`LocoEnv.step` is ``step (own)``). Warp kernels (physics, rendering, the solver's
+notifications) are not torch ops and are not counted. ``host_copies`` counts tensors made from Python data other
+than a scalar (``torch.tensor(list)``, a list index): on a GPU each is a host-to-device copy that waits for the
+device's queue.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import Counter
+
+import torch
+
+PARTS = ("_check_state", "_update_contacts", "_check_terminations", "_compute_rewards", "_log_episodes",
+         "_reset_envs", "_compute_observations", "action_map")
+"""The env methods counted apart (the reset events are counted apart too, as ``event:<function>``)."""
+
+OWN = "step (own)"
+
+
+@contextlib.contextmanager
+def _labelled(env):
+    """Wrap the :data:`PARTS` of ``env`` and its reset events in profiler ranges ``PART::<label>``; undone after."""
+    from torch.profiler import record_function
+
+    def wrap(f, label):
+        def g(*a, **k):
+            with record_function("PART::" + label):
+                return f(*a, **k)
+        return g
+
+    saved = {name: getattr(env, name) for name in PARTS}
+    funcs = [(ev, ev.func) for ev in env._reset_events]
+    try:
+        for name, f in saved.items():
+            setattr(env, name, wrap(f, name))
+        for ev, f in funcs:
+            ev.func = wrap(f, f"event:{getattr(f, '__name__', 'event')}")
+        yield
+    finally:
+        for name in saved:
+            delattr(env, name)  # back to the class's method
+        for ev, f in funcs:
+            ev.func = f
+
+
+def _count(fn) -> tuple[Counter, int]:
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        fn()
+    parts, copies = Counter(), 0
+    for e in prof.events():
+        if not e.name.startswith("aten::"):
+            continue
+        label, nested, p = OWN, False, e.cpu_parent
+        while p is not None:
+            if p.name.startswith("aten::"):
+                nested = True
+                break
+            if p.name.startswith("PART::") and label == OWN:
+                label = p.name[len("PART::"):]
+            p = p.cpu_parent
+        if nested:
+            continue
+        parts[label] += 1
+        if e.name == "aten::lift_fresh" and e.input_shapes and e.input_shapes[0] != []:
+            copies += 1
+    return parts, copies
+
+
+def step_op_counts(env, warmup: int = 3) -> dict:
+    """Top-level torch ops of one ``env.step`` with zero actions in which no episode ends, and of one in which env
+    0 reaches its time-out (the reset of one env), after ``warmup`` steps; ``{"no_reset" | "reset": {"total",
+    "parts": {part: ops}, "host_copies"}}``. Steps ``env`` by ``warmup + 2`` control steps."""
+    actions = torch.zeros(env.num_envs, env.num_actions, device=env.device)
+    for _ in range(warmup):
+        env.step(actions)
+    if bool((env.episode_length_buf >= env.max_episode_length - 2).any()):
+        env.restart_all_episodes()  # the first counted step must end no episode
+
+    def reset_step():
+        env.episode_length_buf[0] = env.max_episode_length - 1
+        env.step(actions)
+
+    out = {}
+    with _labelled(env):
+        for key, fn in (("no_reset", lambda: env.step(actions)), ("reset", reset_step)):
+            parts, copies = _count(fn)
+            out[key] = {"total": sum(parts.values()), "parts": dict(parts.most_common()), "host_copies": copies}
+    return out
+
+
+def format_op_counts(counts: dict) -> str:
+    """The table ``--count_ops`` prints: one row per part, ops without and with a reset."""
+    a, b = counts["no_reset"], counts["reset"]
+    names = sorted(set(a["parts"]) | set(b["parts"]), key=lambda k: (-b["parts"].get(k, 0), k))
+    lines = [f"{'part':<28} {'no reset':>9} {'1 reset':>9}"]
+    lines += [f"{k:<28} {a['parts'].get(k, 0):>9} {b['parts'].get(k, 0):>9}" for k in names]
+    lines.append(f"{'total':<28} {a['total']:>9} {b['total']:>9}")
+    lines.append(f"{'host-to-device copies':<28} {a['host_copies']:>9} {b['host_copies']:>9}")
+    return "\n".join(lines)

@@ -1,0 +1,35 @@
+"""``benchmark.py --count_ops``: torch ops of an env step by part, and host-to-device copies among them."""
+
+from __future__ import annotations
+
+import torch
+from conftest import make_env
+
+from loco_warp.config import EventTerm
+from loco_warp.op_count import format_op_counts, step_op_counts
+
+
+def _list_index(env, env_mask):
+    """A reset event that writes through a Python list index: a host-to-device copy on a GPU."""
+    env.kp[[0, 1]] = torch.where(env_mask[[0, 1]], env.kp[[0, 1]], env.kp[[0, 1]])
+
+
+def test_the_reset_parts_count_only_in_the_step_that_resets_and_no_step_copies_from_the_host():
+    env = make_env("thin_walls", 4, camera__enabled=False)
+    counts = step_op_counts(env)
+    quiet, reset = counts["no_reset"], counts["reset"]
+    assert "_reset_envs" not in quiet["parts"] and "event:randomize_physics" not in quiet["parts"]
+    assert reset["parts"]["_reset_envs"] > 0 and reset["parts"]["event:randomize_physics"] > 0
+    assert reset["parts"]["_compute_observations"] == quiet["parts"]["_compute_observations"]  # same work
+    assert reset["total"] == sum(reset["parts"].values()) > quiet["total"]
+    assert quiet["host_copies"] == 0 and reset["host_copies"] == 0  # the library writes through slices
+    assert env._log_episodes.__func__ is type(env)._log_episodes  # the counting wrappers are gone
+    table = format_op_counts(counts)
+    assert "event:randomize_physics" in table and table.splitlines()[-1].split()[-2:] == ["0", "0"]
+
+
+def test_a_list_index_in_a_reset_event_is_counted_as_host_copies_of_that_event():
+    env = make_env("thin_walls", 4, camera__enabled=False, events={"list_index": EventTerm(func=_list_index)})
+    counts = step_op_counts(env)
+    assert counts["no_reset"]["host_copies"] == 0
+    assert counts["reset"]["host_copies"] >= 1 and counts["reset"]["parts"]["event:_list_index"] > 0
