@@ -134,6 +134,63 @@ class EpisodeRecorder:
         return out
 
 
+TRACE_COLUMNS = {
+    "running": "episodes running",
+    "heading": "heading error [deg]",
+    "forward_speed": "forward speed [m/s]",
+    "distance": "distance [m]",
+    "obstacle_contact": "steps in obstacle contact",
+}
+"""The time-course metrics of :class:`StepTrace` -> table header."""
+
+
+class StepTrace:
+    """The time course of the counted episodes (``evaluate.py --trace``): for every episode step ``t`` (1-based),
+    sums over the counted episodes still running at ``t`` of the |heading| [deg] (:attr:`LocoEnv.heading`), the
+    base's forward (world +x) velocity [m/s], the distance walked [m] and the robot-obstacle contact (force above
+    ``terminations.collision_force``: 1 or 0), read after each env step. The last step of an episode is not seen
+    (the env has reset it by then). Batched: scatter-adds on the device, no host sync."""
+
+    KEYS = ("heading", "forward_speed", "distance", "obstacle_contact")
+
+    def __init__(self, max_episode_length: int, device):
+        self.sums = torch.zeros(len(self.KEYS), max_episode_length + 1, dtype=torch.float64, device=device)
+        self.count = torch.zeros(max_episode_length + 1, dtype=torch.float64, device=device)
+
+    def add(self, env, counting: torch.Tensor) -> None:
+        """After an env step: add the state of the envs in ``counting [N]`` (bool: their episode is counted)."""
+        t = env.episode_length_buf.long().clamp(max=self.count.numel() - 1)
+        live = (counting & (t > 0)).double()  # t = 0: reset at this step, the state is the next episode's
+        vals = torch.stack([torch.rad2deg(env.heading.abs()), env.base_lin_vel_world[:, 0], env.progress,
+                            (env.obstacle_force > env.cfg.terminations.collision_force).float()]).double()
+        self.sums.scatter_add_(1, t[None].expand_as(vals), vals * live)
+        self.count.scatter_add_(0, t, live)
+
+    def rows(self, episodes: int, bin_steps: int = 100) -> list[dict]:
+        """Per bin of ``bin_steps`` episode steps: the share of the ``episodes`` still running, and the means of
+        :attr:`KEYS` over the running episodes' steps (None where none ran)."""
+        sums, count = self.sums.cpu().numpy(), self.count.cpu().numpy()
+        out = []
+        for lo in range(1, count.size, bin_steps):
+            hi = min(lo + bin_steps, count.size)
+            n = count[lo:hi].sum()
+            row = {"steps": f"{lo}-{hi - 1}", "running": round(float(count[lo:hi].mean()) / max(episodes, 1), 3)}
+            for i, key in enumerate(self.KEYS):
+                row[key] = round(float(sums[i, lo:hi].sum() / n), 3) if n > 0 else None
+            out.append(row)
+        return out
+
+
+def trace_markdown(rows: Sequence[dict]) -> str:
+    """A :meth:`StepTrace.rows` table."""
+    head = ["episode steps", *TRACE_COLUMNS.values()]
+    lines = ["| " + " | ".join(head) + " |", "|---|" + "---:|" * len(TRACE_COLUMNS)]
+    for r in rows:
+        cells = [r["steps"]] + ["—" if r[k] is None else f"{r[k]:.2f}" for k in TRACE_COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 class StochasticPolicy:
     """An rsl-rl policy model that samples its actions (the training-time behaviour) instead of taking the mean.
 
@@ -161,13 +218,14 @@ class StochasticPolicy:
 
 
 def run_episodes(env, policy: Callable, episodes: int, progress: Callable[[int, int, int], None] | None = None,
-                 progress_every: int = 100) -> dict[str, np.ndarray]:
+                 progress_every: int = 100, trace: StepTrace | None = None) -> dict[str, np.ndarray]:
     """Roll ``policy`` (obs -> actions; its ``reset(dones)`` is called after every step) in a freshly built
     ``env`` until exactly ``episodes`` episodes ended (see the module docstring). Returns the per-episode arrays of
     :meth:`EpisodeRecorder.result`: the env's ``extras["episodes"]`` values plus ``time_out``.
 
     ``progress(episodes_done, episodes, steps)``, if given, is called every ``progress_every`` env steps (one host
-    sync each) and once at the end."""
+    sync each) and once at the end. ``trace``, if given, gets every step of the counted episodes
+    (:meth:`StepTrace.add`)."""
     if bool((env.episode_length_buf != 0).any()):
         raise ValueError("run_episodes needs an env whose episodes all just started (a freshly built env)")
     rec = EpisodeRecorder(episode_quotas(episodes, env.num_envs), env.device)
@@ -184,6 +242,8 @@ def run_episodes(env, policy: Callable, episodes: int, progress: Callable[[int, 
             ep = extras.get("episodes")
             if ep is not None:
                 rec.add({**ep, "time_out": extras["time_outs"]})
+            if trace is not None:
+                trace.add(env, rec.count < rec.quota)
             if progress is not None and (rec.complete or steps % progress_every == 0):
                 progress(rec.episodes_done(), episodes, steps)
     return rec.result()
@@ -375,4 +435,8 @@ def evaluation_markdown(report: dict) -> str:
             out += ["", "The paper's protocol over seeds (mean ± std of the seeds' means over their runs):", ""]
             out.append(markdown_table(proto["over_seeds"], {**labels, "num_seeds": "seeds"}, rate_pm=True,
                                       columns=PROTOCOL_COLUMNS))
+    for r in report["runs"]:
+        if r.get("trace"):
+            out += ["", f"Time course of {r['task']} | {r['run']} (means over the episodes running at those steps; "
+                    "contact: robot-obstacle force > the collision threshold):", "", trace_markdown(r["trace"])]
     return "\n".join(out) + "\n"

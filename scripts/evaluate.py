@@ -14,6 +14,9 @@ episodes that met an obstacle, as the paper does), fall rate, speed [m/s] and ep
 several runs of one policy (seeds), as mean +- std over runs. Writes eval.json (every episode's values too) and
 eval.md to --out (default: the first checkpoint's run folder), never overwriting: eval_1.json, ... instead.
 ``--stochastic`` samples the actions as in training (seeded by --seed) instead of taking the mean action.
+The heading error is the episode's mean |yaw| from +x [deg]. ``--trace`` adds the episodes' time course per 100
+steps (the share still running, heading error, forward speed, distance, steps in obstacle contact) to eval.json
+("trace" per run) and eval.md.
 
 ``--protocol paper`` adds the paper's scoring next to the per-episode statistics (eval.json's "protocol" section,
 a table in eval.md): per checkpoint --runs R runs (default 10) of 3 episodes, reported as mean +- std over the runs,
@@ -59,6 +62,9 @@ def main() -> None:
     p.add_argument("--noise_scale", type=float, default=None, metavar="S",
                    help="with sampled actions, multiply the policy's action-noise std by S (0 < S; implies "
                         "--stochastic): how much of the gait rides on the noise")
+    p.add_argument("--trace", action="store_true",
+                   help="also report the episodes' time course per 100 steps: running share, heading error, forward "
+                        "speed, distance, obstacle contact")
     run(p.parse_args())
 
 

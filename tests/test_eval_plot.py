@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import glob
 import json
+import math
 import os
 
 import numpy as np
@@ -337,12 +338,16 @@ def _check_run(run, episodes, num_envs):
 def test_evaluate_names_the_reward_its_returns_are_under(seeds, tmp_path):
     _, runs = seeds
     r = run("evaluate.py", "--checkpoint", runs[0], "--episodes", "2", "--num_envs", "2", "--device", "cpu",
-            "--out", str(tmp_path), *FAST, "--set", "env.reward_preset=locotransformer")
+            "--out", str(tmp_path), "--trace", *FAST, "--set", "env.reward_preset=locotransformer")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "trained with reward preset 'learnable'" in r.stderr
     (rr,) = json.loads((tmp_path / "eval.json").read_text())["runs"]
     assert (rr["reward_preset"], rr["train_reward_preset"]) == ("locotransformer", "learnable")
-    assert "| return under |" in (tmp_path / "eval.md").read_text()
+    md = (tmp_path / "eval.md").read_text()
+    assert "| return under |" in md and "heading error [deg]" in md
+    # --trace: the time course (an episode's last step is not seen: the env has reset it by then)
+    assert 0.5 < rr["trace"][0]["running"] <= 1.0 and rr["trace"][0]["heading"] is not None
+    assert all(0.0 <= row["running"] <= 1.0 for row in rr["trace"]) and "Time course of thin_walls" in md
 
 
 def test_evaluate_two_seeds_exact_episodes_and_aggregate(seeds, tmp_path):
@@ -569,3 +574,31 @@ def test_release_bank_keeps_the_weights_only_and_resumes_with_a_fresh_optimizer(
     assert r.returncode == 0, r.stderr[-3000:]
     assert "holds the weights only (no optimizer state): the optimizer starts fresh" in r.stderr
     assert glob.glob(str(tmp_path / "cont" / "model_*.pt"))
+
+
+def test_the_trace_averages_each_episode_step_over_the_counted_episodes_running_there():
+    from types import SimpleNamespace
+
+    from loco_warp.evaluation import StepTrace, trace_markdown
+
+    n = 3
+    env = SimpleNamespace(episode_length_buf=torch.zeros(n, dtype=torch.long), heading=torch.zeros(n),
+                          base_lin_vel_world=torch.zeros(n, 3), progress=torch.zeros(n), obstacle_force=torch.zeros(n),
+                          cfg=SimpleNamespace(terminations=SimpleNamespace(collision_force=1.0)))
+    trace = StepTrace(max_episode_length=4, device="cpu")
+    counting = torch.tensor([True, True, False])  # env 2 reached its quota: never traced
+    for t in (1, 2):
+        env.episode_length_buf = torch.tensor([t, t if t == 1 else 0, t])  # env 1 ended at step 2 (reset: 0)
+        env.heading = torch.tensor([math.pi / 2, -math.pi / 2, 1.0]) * t
+        env.base_lin_vel_world[:, 0] = torch.tensor([0.5, 1.5, 9.0])
+        env.progress = torch.tensor([1.0, 3.0, 9.0]) * t
+        env.obstacle_force = torch.tensor([0.0, 5.0, 5.0])
+        trace.add(env, counting)
+    step1, step2 = trace.rows(episodes=2, bin_steps=1)[:2]
+    assert step1 == {"steps": "1-1", "running": 1.0, "heading": 90.0, "forward_speed": 1.0, "distance": 2.0,
+                     "obstacle_contact": 0.5}
+    assert step2 == {"steps": "2-2", "running": 0.5, "heading": 180.0, "forward_speed": 0.5, "distance": 2.0,
+                     "obstacle_contact": 0.0}
+    assert trace.rows(episodes=2, bin_steps=1)[3]["heading"] is None  # nobody ran step 4
+    assert trace.rows(episodes=2, bin_steps=2)[0]["heading"] == pytest.approx((90 + 90 + 180) / 3, abs=1e-3)
+    assert "| 1-1 | 1.00 | 90.00 |" in trace_markdown([step1])

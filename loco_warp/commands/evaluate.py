@@ -17,6 +17,7 @@ from ..evaluation import (
     DEFAULT_RUNS,
     EPISODES_PER_RUN,
     METRICS,
+    StepTrace,
     StochasticPolicy,
     aggregate,
     evaluation_markdown,
@@ -137,7 +138,8 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
     def progress(done, wanted, steps):
         print(f"  {label}: {done}/{wanted} episodes, {steps} steps, {time.time() - t0:.0f} s", flush=True)
 
-    per_episode = run_episodes(env, policy, args.episodes, progress=progress)
+    trace = StepTrace(int(env.max_episode_length), env.device) if args.trace else None
+    per_episode = run_episodes(env, policy, args.episodes, progress=progress, trace=trace)
     seconds = time.time() - t0
     run = os.path.basename(os.path.dirname(os.path.abspath(path)))
     entry = {
@@ -150,6 +152,8 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
         "seconds": round(seconds, 2), "summary": summarize(per_episode, env.control_dt),
         "per_episode": {k: v.tolist() for k, v in per_episode.items()},
     }
+    if trace is not None:
+        entry["trace"] = trace.rows(args.episodes)
     s = entry["summary"]
     print(f"{spec.name} | {train_cfg.policy} | {path}: {args.episodes} episodes in {seconds:.1f} s, "
           f"return {s['return']['mean']:.2f}, distance {s['distance']['mean']:.2f} m", flush=True)
