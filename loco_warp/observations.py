@@ -53,9 +53,21 @@ def base_ang_vel(env) -> torch.Tensor:
     return env.base_ang_vel
 
 
+def base_euler(env) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The base's Z-Y-X Euler angles ``(roll, pitch, yaw)``, ``[N]`` each [rad], for observation terms: computed
+    once per observation (kept in :attr:`ObservationManager.memo` while the groups are computed), where two terms
+    would compute them twice; outside a computation, every call computes them."""
+    memo = getattr(getattr(env, "observation_manager", None), "memo", None)
+    if memo is None:
+        return roll_pitch_yaw(torch.nan_to_num(env.base_quat))
+    if "euler" not in memo:
+        memo["euler"] = roll_pitch_yaw(torch.nan_to_num(env.base_quat))
+    return memo["euler"]
+
+
 def base_roll_pitch(env) -> torch.Tensor:
     """Base roll and pitch ``[N, 2]`` [rad] (Z-Y-X Euler angles; independent of the yaw)."""
-    roll, pitch, _ = roll_pitch_yaw(torch.nan_to_num(env.base_quat))
+    roll, pitch, _ = base_euler(env)
     return torch.stack([roll, pitch], dim=-1)
 
 
@@ -81,7 +93,7 @@ def base_displacement_rate(env) -> torch.Tensor:
     pos = env.base_pos
     prev = torch.where(env.observation_manager.restarted[:, None], pos, env.prev_base_pos)
     env.prev_base_pos = pos.clone()
-    _, _, yaw = roll_pitch_yaw(torch.nan_to_num(env.base_quat))
+    _, _, yaw = base_euler(env)
     return rotate_yaw_inverse(yaw, pos - prev) / env.control_dt
 
 
@@ -217,6 +229,9 @@ class ObservationManager:
         self.env, self.groups = env, groups
         n, dev = env.num_envs, env.device
         self._pending = torch.ones(n, dtype=torch.bool, device=dev)  # the first observation starts every history
+        self.memo: dict | None = None
+        """While :meth:`compute` runs, values of the current state that several terms use (:func:`base_euler`);
+        None otherwise, so a term called on its own never reads a stale one."""
         self.restarted = torch.zeros(n, dtype=torch.bool, device=dev)
         """``[N]`` bool, during :meth:`compute`: the envs whose episode began since the previous observation (a
         term with state of its own restarts it there)."""
@@ -233,7 +248,11 @@ class ObservationManager:
         """The observation ``TensorDict`` (batch ``[N]``), one entry per group, in the groups' order."""
         env = self.env
         self.restarted, self._pending = self._pending, torch.zeros_like(self._pending)
-        out = {name: self._group(name, group) for name, group in self.groups.items()}
+        self.memo = {}
+        try:
+            out = {name: self._group(name, group) for name, group in self.groups.items()}
+        finally:
+            self.memo = None
         return TensorDict(out, batch_size=[env.num_envs], device=env.device)
 
     def layout(self, group: str) -> dict[str, slice]:

@@ -97,3 +97,17 @@ def test_bad_groups_and_terms_are_one_line_errors():
     with pytest.raises(ValueError, match=r"observation term 'proprio/flat' returned torch.float32 \(3,\)"):
         make_env("thin_walls", 3, camera__enabled=False,
                  observation_terms={"proprio": {"flat": ObservationTerm(func=lambda env: env.progress)}})
+
+
+def test_the_euler_memo_lives_for_one_observation_only():
+    from loco_warp.math_utils import yaw_quat
+    from loco_warp.observations import base_euler, base_roll_pitch
+
+    env = make_env("thin_walls", 2, camera__enabled=False, domain_rand__enabled=False)
+    env.step(torch.zeros(2, 12))
+    assert env.observation_manager.memo is None  # cleared after the step's observation
+    before = base_euler(env)[2].clone()
+    env.sim.joint_q[:, 3:7] = yaw_quat(torch.tensor([0.5, -1.0]))
+    assert torch.allclose(base_euler(env)[2], torch.tensor([0.5, -1.0]), atol=1e-6)  # not the earlier yaw
+    assert not torch.allclose(before, base_euler(env)[2])
+    assert base_roll_pitch(env).shape == (2, 2)
