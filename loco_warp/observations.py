@@ -219,10 +219,15 @@ def observation_groups(cfg: EnvCfg) -> dict[str, ObservationGroup]:
 
 
 # ---------------------------------------------------------------------------------------------------------------
+GROUP_HISTORY = "<history>"
+"""Prefix of the history-buffer keys of a group (``<history>1``: its terms with latency, ``<history>0``: without)."""
+
+
 class ObservationManager:
     """Computes the observation groups of ``env`` (``env.observation_groups``) at every control step and keeps
-    their histories: one buffer per delayed or history-keeping term, ``[N, history_length + env.max_delay, ...]``
-    (the latency's extra frames only for terms with latency), newest first. Envs whose episode began since the
+    their histories: one buffer per group for its terms with latency and one for those without,
+    ``[N, history_length + env.max_delay, ...]`` (the latency's extra frames only for terms with latency), newest
+    first. Envs whose episode began since the
     last observation (:meth:`reset`) get every frame of their history filled with the current one."""
 
     def __init__(self, env, groups: dict[str, ObservationGroup]):
@@ -272,7 +277,7 @@ class ObservationManager:
     # ------------------------------------------------------------------------------------------
     def _group(self, name: str, group: ObservationGroup) -> torch.Tensor:
         env, n = self.env, self.env.num_envs
-        frames = []
+        values, delayed = [], []
         for term_name, term in group.terms.items():
             x = term.func(env, **term.params)
             if not isinstance(x, torch.Tensor) or x.dim() < 2 or x.shape[0] != n or not x.is_floating_point():
@@ -287,12 +292,28 @@ class ObservationManager:
                 x = x.clamp(term.clip[0], term.clip[1])
             if term.scale is not None:
                 x = x * term.scale
-            frames.append(self._history(name, term_name, x, group.history_length, group.latency and term.latency))
-        if len({f.shape[:-1] for f in frames}) > 1:
-            shapes = ", ".join(f"{t} {tuple(f.shape[2:])}" for t, f in zip(group.terms, frames, strict=True))
+            self._shapes[(name, term_name)] = x.shape
+            values.append(x)
+            delayed.append(group.latency and term.latency)
+        if len({x.shape[:-1] for x in values}) > 1:
+            shapes = ", ".join(f"{t} {tuple(x.shape[1:])}" for t, x in zip(group.terms, values, strict=True))
             raise ValueError(f"observation group '{name}': its terms do not concatenate along the last axis ({shapes})")
-        # [N, history, ...], never a view of the env's state (_history returns none); one term: no copy.
-        obs = frames[0] if len(frames) == 1 else torch.cat(frames, dim=-1)
+        # One history for the terms with latency and one for those without: the frames of concatenated terms are the
+        # concatenated frames of the terms' histories, in a fraction of the ops of a history per term.
+        hists = {}
+        for d in dict.fromkeys(delayed):
+            xs = [x for x, dx in zip(values, delayed, strict=True) if dx == d]
+            frame = xs[0] if len(xs) == 1 else torch.cat(xs, dim=-1)
+            hists[d] = self._history(name, f"{GROUP_HISTORY}{int(d)}", frame, group.history_length, d)
+        if len(hists) == 1:
+            obs = hists[delayed[0]]
+        else:  # back into the terms' order
+            start, parts = dict.fromkeys(hists, 0), []
+            for x, d in zip(values, delayed, strict=True):
+                parts.append(hists[d][..., start[d]:start[d] + x.shape[-1]])
+                start[d] += x.shape[-1]
+            obs = torch.cat(parts, dim=-1)
+        # [N, history, ...], never a view of the env's state (_history returns none)
         return obs.reshape(n, -1) if group.flatten_history else obs
 
     def _history(self, group: str, term: str, x: torch.Tensor, length: int, delayed: bool) -> torch.Tensor:
@@ -300,7 +321,6 @@ class ObservationManager:
         ``delayed``; moves the term's buffer on by ``x`` (``[N, ...]``). Never a view of ``x`` (which may be one of
         the env's state); the buffers are replaced, never written in place, so views of them stay valid."""
         env = self.env
-        self._shapes[(group, term)] = x.shape
         extra = env.max_delay if delayed else 0
         if length + extra == 1:
             return x[:, None].clone()
