@@ -1,4 +1,4 @@
-"""Play a trained policy headless and report episode return, distance and collisions (mean +- std).
+"""Play a trained policy headless and report episode return, distance, collisions and heading error (mean +- std).
 
     python scripts/play.py --task thin_obstacle [--checkpoint PATH | --load_run RUN [--checkpoint NAME]]
         [--episodes 10] [--num_envs 16] [--max_steps N] [--video FILE.mp4|FILE.gif [--video_env 0]

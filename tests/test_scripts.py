@@ -43,7 +43,7 @@ def test_play_loads_latest_checkpoint(trained):
     r = run("play.py", "--task", "thin_walls", "--num_envs", "4", "--episodes", "4", "--device", "cpu",
             "--log_root", str(trained), *FAST)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "return:" in r.stdout and "distance:" in r.stdout and "collisions:" in r.stdout
+    assert "return:" in r.stdout and "distance:" in r.stdout and "collisions:" in r.stdout and "heading:" in r.stdout
 
 
 def test_export_writes_onnx_and_torchscript(trained, tmp_path):

@@ -1,5 +1,5 @@
-"""Playing a trained policy headless (scripts/play.py): episode return, distance and collisions (mean +- std),
-with a video of one env and a USD of all of them on request."""
+"""Playing a trained policy headless (scripts/play.py): episode return, distance, collisions and heading error
+[deg] (mean +- std), with a video of one env and a USD of all of them on request."""
 
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def run(args) -> None:
                               max_frames=args.video_steps)
     if args.viewer:
         usd = UsdRecorder(env, args.viewer[1])
-    stats = {"return": [], "distance": [], "collisions": []}
+    stats = {"return": [], "distance": [], "collisions": [], "heading": []}
     t0 = time.perf_counter()
     try:
         steps = _rollout(args, env, policy, stats, video, usd, t0)
