@@ -34,7 +34,7 @@ from . import mdp
 from .actions import ActionMap
 from .config import EnvCfg
 from .faults import FaultInjector
-from .math_utils import quat_rotate, quat_rotate_inverse, yaw_quat
+from .math_utils import quat_rotate, quat_rotate_inverse, quat_yaw, yaw_quat
 from .observations import ObservationManager, observation_groups
 from .robot import RobotCfg
 from .sim import SOLVER_LIMIT_BITS, Simulation
@@ -252,8 +252,7 @@ class LocoEnv(VecEnv):
     @property
     def heading(self) -> torch.Tensor:
         """Yaw of the base from the task's +x direction, ``[N]`` in (-pi, pi] [rad] (the Z-Y-X Euler yaw)."""
-        x, y, z, w = torch.nan_to_num(self.base_quat).unbind(-1)
-        return torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return quat_yaw(torch.nan_to_num(self.base_quat))
 
     @property
     def base_tilt(self) -> torch.Tensor:

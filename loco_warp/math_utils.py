@@ -32,8 +32,17 @@ def roll_pitch_yaw(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.T
     x, y, z, w = q.unbind(-1)
     roll = torch.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = torch.asin((2.0 * (w * y - z * x)).clamp(-1.0, 1.0))
-    yaw = torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
+    return roll, pitch, _yaw(x, y, z, w)
+
+
+def quat_yaw(q: torch.Tensor) -> torch.Tensor:
+    """The Z-Y-X Euler yaw ``[N]`` [rad] of unit quaternions ``q [N, 4]`` (xyzw), as :func:`roll_pitch_yaw` gives
+    it, without the roll and pitch."""
+    return _yaw(*q.unbind(-1))
+
+
+def _yaw(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def rotate_yaw_inverse(yaw: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
