@@ -278,10 +278,11 @@ def find_trained_policy(args, task_name: str, train_cfg):
     return path, ckpt, run_cfg
 
 
-def section_overrides(args, section: str) -> set[str]:
-    """Names of the fields of ``env.<section>`` (e.g. "camera") that ``--set env.<section>.<field>=...`` sets."""
+def section_overrides(args, section: str, root: str = "env") -> set[str]:
+    """Names of the fields of ``<root>.<section>`` (e.g. "env.camera", "train.model") that ``--set
+    <root>.<section>.<field>=...`` sets."""
     names = set()
-    prefix = f"env.{section}."
+    prefix = f"{root}.{section}."
     for assignment in getattr(args, "set", []) or []:
         path = assignment.partition("=")[0].strip()
         if path.startswith(prefix):
@@ -334,6 +335,39 @@ def restore_actions(env_cfg, run_cfg: dict | None, path: str, keep: set[str] = f
     env = (run_cfg or {}).get("env")
     if isinstance(env, dict):  # a run from before action spaces has none saved: the defaults, the joint offsets
         _restore_section(env_cfg, env.get("actions", {}), path, "actions", set(), set(keep), "action space")
+
+
+ARCHITECTURE_FIELDS = ("d_model", "num_tokens", "proprio_hidden", "head_hidden", "num_layers", "d_state", "d_conv",
+                       "expand", "num_heads", "activation", "proprio_normalization")
+"""The :class:`~loco_warp.train_cfg.ModelCfg` fields the weights are tied to (their shapes, or what the layers
+compute with them); the others (scan, layer checkpointing) only change how the same weights run."""
+
+
+def restore_model(train_cfg, run_cfg: dict | None, path: str, keep: set[str] = frozenset()) -> None:
+    """The architecture a checkpoint was trained with replaces the defaults when training resumes from it, as
+    :func:`restore_camera` does for the camera: each of :data:`ARCHITECTURE_FIELDS` takes its value from the saved
+    ``train.model``, with a note naming what changed. A field in ``keep`` (set on the command line,
+    ``section_overrides(args, "model", "train")``) that differs from the saved value is refused with a one-line
+    :class:`UserError`: those weights do not fit it. Nothing happens without a saved model."""
+    try:
+        saved = saved_model(run_cfg or {})
+    except ValueError as e:
+        raise UserError(f"the run config beside checkpoint '{path}': {e}") from None
+    if saved is None:
+        return
+    changed = []
+    for name in ARCHITECTURE_FIELDS:
+        value, current = getattr(saved, name), getattr(train_cfg.model, name)
+        if value == current:
+            continue
+        if name in keep:
+            what = f"{value} MLPs" if name == "activation" else f"train.model.{name}={value!r}"
+            raise UserError(f"checkpoint '{path}' was trained with {what}, this run sets train.model.{name}="
+                            f"{current!r}: its weights do not fit; drop that --set to resume it")
+        changed.append(f"{name} {value!r} (default: {current!r})")
+        setattr(train_cfg.model, name, value)
+    if changed:
+        print(f"note: the model of the run beside '{path}' replaces the defaults: {', '.join(changed)}")
 
 
 def restore_policy_interface(env_cfg, run_cfg: dict | None, path: str, args) -> None:

@@ -1,6 +1,6 @@
 """Efficiency report of a policy (the paper's Table 4): parameters, FLOPs per control step, memory and latency.
 
-    python scripts/model_stats.py --policy mamba [--tokens 64] [--num_envs 4096] [--ppo_update] [--separate]
+    python scripts/model_stats.py --policy mamba [--tokens 16] [--num_envs 4096] [--ppo_update] [--separate]
 
 The model is the default shared trunk (policy and value heads on one backbone); ``--separate`` measures a
 separate critic backbone instead. Reports, on the current device: parameters of actor and critic; FLOPs of one
@@ -19,13 +19,14 @@ from loco_warp.cli import Parser, positive_int, run_main
 from loco_warp.commands.model_stats import run
 from loco_warp.models import POLICIES
 from loco_warp.models.scan import REDUCTIONS, STATE_SPLITS
-from loco_warp.train_cfg import SCAN_IMPLS
+from loco_warp.train_cfg import SCAN_IMPLS, ModelCfg
 
 
 def main() -> None:
     p = Parser(description=__doc__)
     p.add_argument("--policy", default="mamba", help=", ".join(POLICIES))
-    p.add_argument("--tokens", type=int, default=64, choices=[16, 32, 64, 256], help="visual tokens")
+    p.add_argument("--tokens", type=int, default=ModelCfg().num_tokens, choices=[16, 32, 64, 256],
+                   help="visual tokens (default: the model default)")
     p.add_argument("--num_envs", type=positive_int, default=None, help="rollout batch (default 4096 GPU, 64 CPU)")
     p.add_argument("--train_trajectories", type=positive_int, default=None,
                    help="trajectories per training mini-batch (default 512 = 12288 samples on GPU, 16 on CPU)")

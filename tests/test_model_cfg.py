@@ -24,7 +24,7 @@ from loco_warp.config import to_dict
 from loco_warp.errors import UserError
 from loco_warp.models import TokenModel
 from loco_warp.models.storage import PackedRolloutStorage
-from loco_warp.runner import build_configs, find_trained_policy, saved_model
+from loco_warp.runner import build_configs, find_trained_policy, restore_model, saved_model
 from loco_warp.train_cfg import MODEL_ARGS, ModelCfg, TrainCfg, model_cfg_from_dict, to_rsl_rl
 
 PRETRAINED = os.path.join(ROOT, "pretrained", "thin_walls", "mamba")
@@ -110,7 +110,8 @@ def test_saved_run_config_sets_the_model(tmp_path):
 
 def test_banked_run_configs_hold_train_model_and_play(tmp_path):
     """Every config.json under pretrained/ carries its model as train.model; the first banked segment of
-    pretrained/thin_walls/mamba (migrated from the untyped model settings) resolves to the default model, the
+    pretrained/thin_walls/mamba (migrated from the untyped model settings) resolves to the default model of its time
+    (64 depth tokens), the
     banked checkpoint beside that config plays (play.py only reads the run folder), and the bank plays one whole
     episode."""
     configs = glob.glob(os.path.join(ROOT, "pretrained", "**", "config.json"), recursive=True)
@@ -121,7 +122,7 @@ def test_banked_run_configs_hold_train_model_and_play(tmp_path):
         assert isinstance(train.get("model"), dict) and "policy_kwargs" not in train, path
     first_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
     with open(first_cfg) as f:
-        assert saved_model(json.load(f)) == ModelCfg()
+        assert saved_model(json.load(f)) == ModelCfg(num_tokens=64)
     ckpt = sorted(n for n in os.listdir(PRETRAINED) if n.startswith("model_"))[-1]
     shutil.copy(os.path.join(PRETRAINED, ckpt), tmp_path / ckpt)
     shutil.copy(first_cfg, tmp_path / "config.json")
@@ -207,3 +208,23 @@ def test_runner_class_is_defined_at_module_level():
 
     assert runner.loco_runner_class() is loco_runner.LocoRunner is runner.LocoRunner
     assert loco_runner.LocoRunner.__qualname__ == "LocoRunner"
+
+
+def test_resuming_takes_the_saved_architecture_and_refuses_a_contradicting_set(capsys):
+    """Training resumed from a run builds that run's architecture (a 64-token bank under the 16-token default
+    loads as 64 tokens, with a note), keeps the fields that only change how the weights run (the scan), and refuses
+    a ``--set`` of an architecture field that contradicts the saved one."""
+    saved = {"train": {"model": to_dict(ModelCfg(num_tokens=64, head_hidden=(64,), scan={"chunk": 32}))}}
+    train_cfg = TrainCfg()
+    assert train_cfg.model.num_tokens != 64
+    restore_model(train_cfg, saved, "bank/model_9.pt")
+    assert train_cfg.model.num_tokens == 64 and train_cfg.model.head_hidden == (64,)
+    assert train_cfg.model.scan.chunk == ModelCfg().scan.chunk  # not an architecture field: the run's own
+    assert "num_tokens 64" in capsys.readouterr().out
+    train_cfg = TrainCfg(model=ModelCfg(head_hidden=(64,)))
+    restore_model(train_cfg, saved, "bank/model_9.pt", keep={"head_hidden"})  # set to the saved value: fine
+    assert train_cfg.model.num_tokens == 64
+    with pytest.raises(UserError, match=r"train.model.num_tokens=64.*do not fit"):
+        restore_model(TrainCfg(), saved, "bank/model_9.pt", keep={"num_tokens"})
+    restore_model(train_cfg := TrainCfg(), {"policy": "mamba"}, "old/model_1.pt")  # nothing saved: the defaults
+    assert train_cfg.model == ModelCfg()

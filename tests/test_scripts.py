@@ -138,14 +138,14 @@ def test_resume_from_checkpoint_continues_in_a_new_run(trained):
     assert sorted(glob.glob(os.path.join(run_dir, "model_*.pt")))  # the source run is left as it was
 
 
-def test_resume_refuses_a_run_with_other_mlp_activations(tmp_path):
-    """A run trained with ReLU MLPs (its train.model says so) is refused with the flag to add, instead of
-    silently loading ReLU weights into ELU layers (the shapes agree)."""
+def test_resume_refuses_a_set_that_contradicts_the_runs_mlp_activations(tmp_path):
+    """A run trained with ReLU MLPs (its train.model says so) resumed with ``--set train.model.activation=elu`` is
+    refused in one line, instead of loading ReLU weights into ELU layers (the shapes agree)."""
     run_dir = tmp_path / "thin_walls" / "relu_run"
     run_dir.mkdir(parents=True)
     torch.save({"actor_state_dict": {}, "critic_state_dict": {}, "iter": 3}, run_dir / "model_3.pt")
     (run_dir / "config.json").write_text(json.dumps({"policy": "mamba", "train": {"model": {"activation": "relu"}}}))
     r = run("train.py", "--num_envs", "4", "--max_iterations", "1", "--device", "cpu", "--log_root", str(tmp_path),
-            "--checkpoint", str(run_dir))
+            "--checkpoint", str(run_dir), "--set", "train.model.activation=elu")
     _one_line_error(r, "trained with relu MLPs", "activation")
     assert sorted(os.listdir(tmp_path / "thin_walls")) == ["relu_run"]  # no new run folder left behind

@@ -18,9 +18,10 @@ from ..runner import (
     load_into_runner,
     make_env,
     make_runner,
+    restore_model,
     restore_policy_interface,
     save_run_config,
-    saved_model,
+    section_overrides,
 )
 from ..stops import TrainingInterrupted
 from ..video import TrainingVideo, clip_format
@@ -48,8 +49,8 @@ class TrainingRun:
 
 def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, dict | None]:
     """(path, checkpoint) named by ``--resume`` / ``--checkpoint`` / ``--load_run``, read and checked against this
-    run's policy before the env is built, whose camera and action space become the checkpoint's
-    (:func:`restore_policy_interface`); (None, None) for a fresh run."""
+    run's policy before the env is built, whose model architecture (:func:`restore_model`), camera and action space
+    become the checkpoint's (:func:`restore_policy_interface`); (None, None) for a fresh run."""
     log_root = getattr(args, "log_root", "logs")
     checkpoint = run_checkpoint(getattr(args, "load_run", None), getattr(args, "checkpoint", None), log_root,
                                 spec.name)
@@ -61,13 +62,7 @@ def _checkpoint_to_resume(args, spec, env_cfg, train_cfg) -> tuple[str | None, d
     if saved_policy and saved_policy != train_cfg.policy:
         raise UserError(f"checkpoint '{path}' was trained with --policy {saved_policy}, this run uses "
                         f"--policy {train_cfg.policy}")
-    try:
-        model = saved_model(saved)
-    except ValueError as e:
-        raise UserError(f"the run config beside checkpoint '{path}': {e}") from None
-    if model is not None and model.activation != train_cfg.model.activation:  # the weights' shapes agree
-        raise UserError(f"checkpoint '{path}' was trained with {model.activation} MLPs, this run builds "
-                        f"{train_cfg.model.activation}: add --set train.model.activation={model.activation}")
+    restore_model(train_cfg, saved, path, keep=section_overrides(args, "model", "train"))
     restore_policy_interface(env_cfg, saved, path, args)
     return path, ckpt
 

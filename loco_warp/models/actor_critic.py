@@ -52,7 +52,7 @@ class DepthTokenizer(nn.Module):
 
     GRIDS = {256: (16, 16), 64: (8, 8), 32: (8, 4), 16: (4, 4)}
 
-    def __init__(self, in_channels: int, d_model: int, num_tokens: int = 64, image_hw=(64, 64)):
+    def __init__(self, in_channels: int, d_model: int, num_tokens: int = 16, image_hw=(64, 64)):
         super().__init__()
         if num_tokens not in self.GRIDS:
             raise ValueError(f"num_tokens must be one of {sorted(self.GRIDS)}, got {num_tokens}")
@@ -98,7 +98,7 @@ class TokenModel(nn.Module):
         use_proprio: bool = True,
         use_depth: bool = True,
         d_model: int = 128,
-        num_tokens: int = 64,
+        num_tokens: int = 16,
         proprio_hidden: tuple[int, ...] = (256, 256),
         head_hidden: tuple[int, ...] = (256, 256),
         num_layers: int = 2,
