@@ -31,12 +31,14 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "split2": ("train.model.scan.experimental.state_split=2",),
     "split4": ("train.model.scan.experimental.state_split=4",),
     "sim_eager": ("env.sim.use_graph=False",),
+    "tok64": ("train.model.num_tokens=64",),
 }
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
 (:class:`BenchCfg`)) on top of the task's configs and the command line's ``--set``. ``default``: none;
 ``amp``: bf16 autocast of the policy trunk; ``compile``: ``torch.compile`` of actor and critic; ``fast_math``,
 ``shuffle``, ``split2``/``split4``: the fused CUDA scan's experimental backward levers; ``sim_eager``: the
-physics substeps launched eagerly instead of replayed as a captured graph (the reverse lever)."""
+physics substeps launched eagerly instead of replayed as a captured graph (the reverse lever); ``tok64``: 64 depth
+tokens a control step, the default before 16 (the reverse lever)."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",
