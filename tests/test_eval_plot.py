@@ -602,3 +602,29 @@ def test_the_trace_averages_each_episode_step_over_the_counted_episodes_running_
     assert trace.rows(episodes=2, bin_steps=1)[3]["heading"] is None  # nobody ran step 4
     assert trace.rows(episodes=2, bin_steps=2)[0]["heading"] == pytest.approx((90 + 90 + 180) / 3, abs=1e-3)
     assert "| 1-1 | 1.00 | 90.00 |" in trace_markdown([step1])
+
+
+def test_bank_links_a_segment_resumed_from_a_run_banked_under_another_name(tmp_path):
+    """A run resumed from its parent's own run folder (``resumed_from.run`` = "first") whose parent was banked
+    under another segment name ("first_seg") names that segment in the bank, so the bank's curve is one."""
+    import torch
+
+    from loco_warp.commands.bank import bank_run
+
+    def segment(name, it, resumed=None):
+        d = tmp_path / name
+        d.mkdir()
+        cfg = {"env": {"num_envs": 4}, "rsl_rl": {"num_steps_per_env": 8}, "train": {"model": {}}}
+        if resumed:
+            cfg["resumed_from"] = resumed
+        (d / "config.json").write_text(json.dumps(cfg))
+        torch.save({"iter": it, "actor_state_dict": {}, "critic_state_dict": {}, "infos": {}}, d / f"model_{it}.pt")
+        return str(d)
+
+    bank = tmp_path / "bank"
+    bank_run(segment("first_seg", 5), str(bank), "CPU")
+    bank_run(segment("second", 9, {"run": "first", "iteration": 5, "checkpoint": "/m/model_5.pt"}), str(bank), "CPU")
+    saved = json.loads((bank / "runs" / "second" / "config.json").read_text())["resumed_from"]
+    assert saved == {"run": "first_seg", "iteration": 5, "checkpoint": "model_5.pt"}
+    bank_run(segment("third", 12, {"run": "elsewhere", "iteration": 7}), str(bank), "CPU")  # no segment ends at 7
+    assert json.loads((bank / "runs" / "third" / "config.json").read_text())["resumed_from"]["run"] == "elsewhere"

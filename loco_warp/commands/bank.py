@@ -86,8 +86,13 @@ def bank_run(source: str, bank: str, where: str, release: bool = False) -> str:
         raise UserError(f"run folder '{run_dir}' has the bank's own name; rename it first")
     resumed = cfg.get("resumed_from") if isinstance(cfg.get("resumed_from"), dict) else None
     earlier = [r for r in record if r["segment"] != segment]
-    if resumed and resumed.get("run") == os.path.basename(os.path.normpath(bank)) and earlier:
-        resumed["run"] = earlier[-1]["segment"]  # resumed from the bank: its parent is the bank's newest segment
+    if resumed and earlier and resumed.get("run") not in {r["segment"] for r in earlier}:
+        if resumed.get("run") == os.path.basename(os.path.normpath(bank)):
+            resumed["run"] = earlier[-1]["segment"]  # resumed from the bank: its parent is the bank's newest segment
+        else:  # resumed from a run banked under another name: the segment that ends where this one starts
+            ends = [r["segment"] for r in earlier if r["iteration_to"] == int(resumed.get("iteration", -1))]
+            if ends:
+                resumed["run"] = ends[-1]
     if resumed and resumed.get("checkpoint"):
         resumed["checkpoint"] = os.path.basename(str(resumed["checkpoint"]))  # no machine's paths in the bank
     seg_dir = os.path.join(bank, "runs", segment)
