@@ -2,10 +2,10 @@
 all envs.
 
 * :class:`VideoRecorder` renders a color view that follows one env with Newton's ray-traced ``SensorCamera``
-  (1.9 m behind, 1.1 m left and 1.3 m above the base, looking 1.2 m ahead of it), only that env's world, one view
-  per frame, the ground in a checkerboard of Newton's so that motion over it reads. The env's policy depth input (the
-  newest frame of the ``depth`` observation stack, white = far) is an inset in the top-right corner and its
-  distance walked and collision count are written on the frame. MP4 is encoded by imageio-ffmpeg (libx264),
+  (1.5 m behind, 0.6 m to the right of and 1.9 m above the base, looking 0.8 m ahead of it), only that env's world,
+  one view per frame, the ground in a checkerboard of Newton's so that motion over it reads. The env's policy depth
+  input (the newest frame of the ``depth`` observation stack, white = far) is an inset in the top-right corner and
+  its distance walked and collision count are written on the frame. MP4 is encoded by imageio-ffmpeg (libx264),
   GIF by Pillow. :class:`TrainingVideo` records clips of it every N control steps of training (train.py
   ``--video``).
 * :class:`UsdRecorder` hands the rollout to Newton's ``newton.viewer.ViewerUSD``: robots and ground from the
@@ -29,9 +29,10 @@ from .errors import UserError
 
 VIDEO_FORMATS = (".mp4", ".gif")
 USD_FORMATS = (".usd", ".usda", ".usdc")
-CAMERA_OFFSET = (-1.9, -1.1, 1.3)
-"""Camera position relative to the followed base [m] (world axes): close enough that the gait reads at 320x240."""
-CAMERA_TARGET = (1.2, 0.0, -0.05)
+CAMERA_OFFSET = (-1.5, -0.6, 1.9)
+"""Camera position relative to the followed base [m] (world axes): close enough that the gait reads at 320x240, and
+above the thin obstacle boxes (1.4 m tall), which hid the robot from a camera at 1.3 m."""
+CAMERA_TARGET = (0.8, 0.0, -0.1)
 """Point the camera looks at, relative to the followed base [m]."""
 CAMERA_FOV_DEG = 60.0
 """Vertical field of view of the color camera [deg]."""
