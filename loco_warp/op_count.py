@@ -1,4 +1,4 @@
-"""Torch ops of one env step, by part: ``scripts/benchmark.py --count_ops``
+"""Torch ops of one env step and of one rollout step, by part: ``scripts/benchmark.py --count_ops``
 (docs/benchmarking.md#where-does-the-collection-go).
 
 On a GPU at a thousand envs most torch ops of the env step are tiny kernels whose cost is their launch, so the
@@ -37,6 +37,7 @@ def _labelled(env):
         return g
 
     saved = {name: getattr(env, name) for name in PARTS}
+    own = {name: env.__dict__[name] for name in PARTS if name in env.__dict__}  # instance attributes (action_map)
     funcs = [(ev, ev.func) for ev in env._reset_events]
     try:
         for name, f in saved.items():
@@ -46,7 +47,10 @@ def _labelled(env):
         yield
     finally:
         for name in saved:
-            delattr(env, name)  # back to the class's method
+            if name in own:
+                setattr(env, name, own[name])
+            else:
+                delattr(env, name)  # back to the class's method
         for ev, f in funcs:
             ev.func = f
 
@@ -96,6 +100,72 @@ def step_op_counts(env, warmup: int = 3) -> dict:
             parts, copies = _count(fn)
             out[key] = {"total": sum(parts.values()), "parts": dict(parts.most_common()), "host_copies": copies}
     return out
+
+
+ROLLOUT_PARTS = ("act: actor", "act: critic", "act (own)", "env.step", "process_env_step", "logger")
+"""The parts of a rollout step of rsl-rl's runner that :func:`rollout_op_counts` counts apart."""
+
+
+@contextlib.contextmanager
+def _labelled_rollout(runner):
+    """Profiler ranges ``PART::act: actor`` / ``PART::act: critic`` around the policy's forward passes; undone
+    after."""
+    from torch.profiler import record_function
+
+    modules = [(runner.alg.actor, "act: actor"), (runner.alg.critic, "act: critic")]
+
+    def wrap(f, label):
+        def g(*a, **k):
+            with record_function("PART::" + label):
+                return f(*a, **k)
+        return g
+
+    try:
+        for m, label in modules:
+            m.forward = wrap(m.forward, label)  # an instance attribute: nn.Module.__call__ calls it
+        yield
+    finally:
+        for m, _ in modules:
+            del m.forward
+
+
+def rollout_op_counts(runner, warmup: int = 3) -> dict:
+    """Top-level torch ops of one rollout step as rsl-rl's ``OnPolicyRunner.learn`` runs it (``alg.act``, the env
+    step, ``alg.process_env_step``, ``logger.process_env_step``) in which no episode ends, after ``warmup`` steps:
+    ``{"total", "parts": {part: ops}, "host_copies"}`` with the parts of :data:`ROLLOUT_PARTS`. The Mamba scan is a
+    Warp kernel on CUDA and a C function on the CPU, no torch op either way; the ops around it may differ by
+    device. ``logger`` counts nothing for a runner without a log folder (rsl-rl's logger then keeps no sums). Empties
+the runner's rollout storage after every step."""
+    from torch.profiler import record_function
+
+    alg, env = runner.alg, runner.env
+
+    state = {}
+
+    def step():
+        obs = state["obs"]
+        with record_function("PART::act (own)"):
+            actions = alg.act(obs).to(env.device)
+        with record_function("PART::env.step"):
+            obs, rewards, dones, extras = env.step(actions)
+        with record_function("PART::process_env_step"):
+            step_dict = alg.process_env_step(obs, rewards, dones, extras)
+        with record_function("PART::logger"):
+            runner.logger.process_env_step(dones, extras, step_dict)
+        alg.storage.clear()
+        state.update(obs=obs, dones=dones)
+
+    with torch.inference_mode():
+        env.restart_all_episodes()
+        state["obs"] = env.get_observations()
+        for _ in range(warmup):
+            step()
+        with _labelled_rollout(runner):
+            for _ in range(3):  # a step in which an episode ends (a fall) is counted again
+                parts, copies = _count(step)
+                if not bool(state["dones"].any()):
+                    break
+    return {"total": sum(parts.values()), "parts": dict(parts.most_common()), "host_copies": copies}
 
 
 def format_op_counts(counts: dict) -> str:

@@ -6,7 +6,9 @@ import torch
 from conftest import make_env
 
 from loco_warp.config import EventTerm
-from loco_warp.op_count import format_op_counts, step_op_counts
+from loco_warp.op_count import ROLLOUT_PARTS, format_op_counts, rollout_op_counts, step_op_counts
+from loco_warp.runner import make_runner
+from loco_warp.train_cfg import TrainCfg
 
 
 def _list_index(env, env_mask):
@@ -24,6 +26,7 @@ def test_the_reset_parts_count_only_in_the_step_that_resets_and_no_step_copies_f
     assert reset["total"] == sum(reset["parts"].values()) > quiet["total"]
     assert quiet["host_copies"] == 0 and reset["host_copies"] == 0  # the library writes through slices
     assert env._log_episodes.__func__ is type(env)._log_episodes  # the counting wrappers are gone
+    assert "action_map" not in type(env).__dict__ and callable(env.action_map)  # an instance attribute, kept
     table = format_op_counts(counts)
     assert "event:randomize_physics" in table and table.splitlines()[-1].split()[-2:] == ["0", "0"]
 
@@ -33,3 +36,19 @@ def test_a_list_index_in_a_reset_event_is_counted_as_host_copies_of_that_event()
     counts = step_op_counts(env)
     assert counts["no_reset"]["host_copies"] == 0
     assert counts["reset"]["host_copies"] >= 1 and counts["reset"]["parts"]["event:_list_index"] > 0
+
+
+def test_a_rollout_step_counts_the_policy_apart_from_the_env_and_leaves_the_runner_as_it_was():
+    """The policy's act (actor, critic), the env step and the storage are counted apart; the env step's share is
+    the env's own count of a quiet step (same code), and the runner trains on afterwards."""
+    env = make_env("thin_walls", 4, camera__enabled=False)
+    cfg = TrainCfg(policy="proprio_mlp", num_steps_per_env=4)
+    runner, _ = make_runner(env, cfg, log_dir=None)
+    quiet = step_op_counts(env)["no_reset"]["total"]
+    counts = rollout_op_counts(runner)
+    assert set(counts["parts"]) <= set(ROLLOUT_PARTS)
+    assert counts["parts"]["act: actor"] > 0 and counts["parts"]["process_env_step"] > 0
+    assert counts["parts"]["env.step"] == quiet and counts["host_copies"] == 0
+    assert counts["total"] == sum(counts["parts"].values())
+    assert "forward" not in runner.alg.actor.__dict__  # the counting wrappers are gone
+    runner.learn(1)

@@ -69,7 +69,7 @@ def run(args) -> None:
     if ranks is not None:
         setup_rank(ranks, env_cfg, args.device)
     if args.count_ops:
-        count_ops(env_cfg)
+        count_ops(env_cfg, train_cfg)
         return
     if args.ppo_only:
         try:
@@ -159,16 +159,25 @@ def run(args) -> None:
     }))
 
 
-def count_ops(env_cfg) -> None:
-    """``--count_ops``: the torch ops of one env step without and with a reset, by part (loco_warp/op_count.py),
-    as a table and one JSON line."""
-    from ..op_count import format_op_counts, step_op_counts
+def count_ops(env_cfg, train_cfg) -> None:
+    """``--count_ops``: the torch ops of one env step without and with a reset, by part, and of one rollout step of
+    the training loop (the policy's act, the env step, the storage and the logger; loco_warp/op_count.py), as
+    tables and one JSON line."""
+    from ..op_count import format_op_counts, rollout_op_counts, step_op_counts
 
     env = make_env(env_cfg)
     counts = step_op_counts(env)
     print(f"\n{env_cfg.task} | {env.num_envs} envs | {env.device} | top-level torch ops of one env step")
     print(format_op_counts(counts))
-    print(json.dumps({"task": env_cfg.task, "num_envs": env.num_envs, "device": env.device, "op_counts": counts}))
+    runner, _ = make_runner(env, train_cfg, log_dir=None)
+    rollout = rollout_op_counts(runner)
+    print(f"\npolicy {train_cfg.policy} | top-level torch ops of one rollout step (no episode ends)")
+    for part, ops in rollout["parts"].items():
+        print(f"{part:<28} {ops:>9}")
+    print(f"{'total':<28} {rollout['total']:>9}")
+    print(f"{'host-to-device copies':<28} {rollout['host_copies']:>9}")
+    print(json.dumps({"task": env_cfg.task, "num_envs": env.num_envs, "device": env.device, "op_counts": counts,
+                      "policy": train_cfg.policy, "rollout_op_counts": rollout}))
 
 
 def ppo_only(env_cfg, train_cfg, args, ranks) -> None:
