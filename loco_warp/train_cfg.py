@@ -59,8 +59,8 @@ class ModelCfg:
     """Token width d."""
     num_tokens: int = 16
     """Depth tokens per control step: 16 (4x4 patches of 16x16 px, the reference LocoTransformer's grid; a step's
-    sequence is 17 tokens), 32 (8x4), 64 (8x8) or 256 (16x16). 16: a PPO iteration in 0.6x the time of 64's, learning
-    as 64 does (docs/benchmarking.md#how-many-visual-tokens)."""
+    sequence is 17 tokens), 32 (8x4), 64 (8x8) or 256 (16x16). 16: a faster PPO iteration than 64, learning as 64
+    does (docs/benchmarking.md#how-many-visual-tokens)."""
     proprio_hidden: tuple[int, ...] = (256, 256)
     """Hidden widths of the proprioception MLP (before its projection to d); at least one."""
     head_hidden: tuple[int, ...] = (256, 256)

@@ -31,7 +31,7 @@ VIDEO_FORMATS = (".mp4", ".gif")
 USD_FORMATS = (".usd", ".usda", ".usdc")
 CAMERA_OFFSET = (-1.5, -0.6, 1.9)
 """Camera position relative to the followed base [m] (world axes): close enough that the gait reads at 320x240, and
-above the thin obstacle boxes (1.4 m tall), which hid the robot from a camera at 1.3 m."""
+above the thin obstacle boxes, so that they do not hide the robot."""
 CAMERA_TARGET = (0.8, 0.0, -0.1)
 """Point the camera looks at, relative to the followed base [m]."""
 CAMERA_FOV_DEG = 60.0
