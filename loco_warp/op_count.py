@@ -134,8 +134,8 @@ def rollout_op_counts(runner, warmup: int = 3) -> dict:
     step, ``alg.process_env_step``, ``logger.process_env_step``) in which no episode ends, after ``warmup`` steps:
     ``{"total", "parts": {part: ops}, "host_copies"}`` with the parts of :data:`ROLLOUT_PARTS`. The Mamba scan is a
     Warp kernel on CUDA and a C function on the CPU, no torch op either way; the ops around it may differ by
-    device. ``logger`` counts nothing for a runner without a log folder (rsl-rl's logger then keeps no sums). Empties
-the runner's rollout storage after every step."""
+    device. ``logger`` counts nothing for a runner without a log folder (rsl-rl's logger then keeps no sums).
+    Empties the runner's rollout storage after every step."""
     from torch.profiler import record_function
 
     alg, env = runner.alg, runner.env
