@@ -137,6 +137,7 @@ class EpisodeRecorder:
 TRACE_COLUMNS = {
     "running": "episodes running",
     "heading": "heading error [deg]",
+    "yaw": "yaw [deg], + left",
     "forward_speed": "forward speed [m/s]",
     "distance": "distance [m]",
     "obstacle_contact": "steps in obstacle contact",
@@ -147,11 +148,12 @@ TRACE_COLUMNS = {
 class StepTrace:
     """The time course of the counted episodes (``evaluate.py --trace``): for every episode step ``t`` (1-based),
     sums over the counted episodes still running at ``t`` of the |heading| [deg] (:attr:`LocoEnv.heading`), the
-    base's forward (world +x) velocity [m/s], the distance walked [m] and the robot-obstacle contact (force above
+    signed heading (yaw [deg], positive counterclockwise, toward +y: a drift to one side), the base's forward
+    (world +x) velocity [m/s], the distance walked [m] and the robot-obstacle contact (force above
     ``terminations.collision_force``: 1 or 0), read after each env step. The last step of an episode is not seen
     (the env has reset it by then). Batched: scatter-adds on the device, no host sync."""
 
-    KEYS = ("heading", "forward_speed", "distance", "obstacle_contact")
+    KEYS = ("heading", "yaw", "forward_speed", "distance", "obstacle_contact")
 
     def __init__(self, max_episode_length: int, device):
         self.sums = torch.zeros(len(self.KEYS), max_episode_length + 1, dtype=torch.float64, device=device)
@@ -161,7 +163,8 @@ class StepTrace:
         """After an env step: add the state of the envs in ``counting [N]`` (bool: their episode is counted)."""
         t = env.episode_length_buf.long().clamp(max=self.count.numel() - 1)
         live = (counting & (t > 0)).double()  # t = 0: reset at this step, the state is the next episode's
-        vals = torch.stack([torch.rad2deg(env.heading.abs()), env.base_lin_vel_world[:, 0], env.progress,
+        yaw = torch.rad2deg(env.heading)
+        vals = torch.stack([yaw.abs(), yaw, env.base_lin_vel_world[:, 0], env.progress,
                             (env.obstacle_force > env.cfg.terminations.collision_force).float()]).double()
         self.sums.scatter_add_(1, t[None].expand_as(vals), vals * live)
         self.count.scatter_add_(0, t, live)

@@ -347,6 +347,7 @@ def test_evaluate_names_the_reward_its_returns_are_under(seeds, tmp_path):
     assert "| return under |" in md and "heading error [deg]" in md
     # --trace: the time course (an episode's last step is not seen: the env has reset it by then)
     assert 0.5 < rr["trace"][0]["running"] <= 1.0 and rr["trace"][0]["heading"] is not None
+    assert abs(rr["trace"][0]["yaw"]) <= rr["trace"][0]["heading"] + 1e-6 and "yaw [deg], + left" in md
     assert all(0.0 <= row["running"] <= 1.0 for row in rr["trace"]) and "Time course of thin_walls" in md
 
 
@@ -595,13 +596,13 @@ def test_the_trace_averages_each_episode_step_over_the_counted_episodes_running_
         env.obstacle_force = torch.tensor([0.0, 5.0, 5.0])
         trace.add(env, counting)
     step1, step2 = trace.rows(episodes=2, bin_steps=1)[:2]
-    assert step1 == {"steps": "1-1", "running": 1.0, "heading": 90.0, "forward_speed": 1.0, "distance": 2.0,
-                     "obstacle_contact": 0.5}
-    assert step2 == {"steps": "2-2", "running": 0.5, "heading": 180.0, "forward_speed": 0.5, "distance": 2.0,
-                     "obstacle_contact": 0.0}
+    assert step1 == {"steps": "1-1", "running": 1.0, "heading": 90.0, "yaw": 0.0, "forward_speed": 1.0,
+                     "distance": 2.0, "obstacle_contact": 0.5}  # one turned left, one right: no net side
+    assert step2 == {"steps": "2-2", "running": 0.5, "heading": 180.0, "yaw": 180.0, "forward_speed": 0.5,
+                     "distance": 2.0, "obstacle_contact": 0.0}
     assert trace.rows(episodes=2, bin_steps=1)[3]["heading"] is None  # nobody ran step 4
     assert trace.rows(episodes=2, bin_steps=2)[0]["heading"] == pytest.approx((90 + 90 + 180) / 3, abs=1e-3)
-    assert "| 1-1 | 1.00 | 90.00 |" in trace_markdown([step1])
+    assert "| 1-1 | 1.00 | 90.00 | 0.00 |" in trace_markdown([step1])
 
 
 def test_bank_links_a_segment_resumed_from_a_run_banked_under_another_name(tmp_path):
