@@ -43,7 +43,8 @@ def find_runs(paths: Sequence[str]) -> list[str]:
 
 
 def read_run(run_dir: str) -> dict:
-    """A run's learning curves: ``{"task", "policy", "name", "curves": {tag: (env_steps, seconds, values)}}``.
+    """A run's learning curves: ``{"task", "policy", "name", "bank", "curves": {tag: (env_steps, seconds,
+    values)}}`` (``bank``: :func:`bank_of`).
 
     The x axes: env-steps = (iteration + 1) * num_envs * num_steps_per_env (* world_size for a distributed run;
     from ``config.json``; a resumed run
@@ -83,8 +84,18 @@ def read_run(run_dir: str) -> dict:
         order = np.argsort(steps, kind="stable")
         curves[tag] = (steps[order], secs[order], vals[order])
     return {"dir": run_dir, "task": cfg.get("task", "?"), "policy": cfg.get("policy", "?"),
-            "name": os.path.basename(os.path.normpath(run_dir)), "curves": curves, "resumed_from": resumed,
-            "per_iteration": per_iteration}
+            "name": os.path.basename(os.path.normpath(run_dir)), "bank": bank_of(run_dir), "curves": curves,
+            "resumed_from": resumed, "per_iteration": per_iteration}
+
+
+def bank_of(run_dir: str) -> str | None:
+    """The name of the bank (``bank.py``'s folder: ``record.json`` and ``runs/<segment>/``) that holds the segment
+    ``run_dir``, None for a run outside a bank."""
+    runs_dir = os.path.dirname(os.path.abspath(os.path.normpath(run_dir)))
+    bank = os.path.dirname(runs_dir)
+    if os.path.basename(runs_dir) == "runs" and os.path.isfile(os.path.join(bank, "record.json")):
+        return os.path.basename(bank)
+    return None
 
 
 def chain_runs(runs: Sequence[dict]) -> list[dict]:
@@ -125,9 +136,10 @@ def chain_runs(runs: Sequence[dict]) -> list[dict]:
 
 def group_runs(runs: Sequence[dict], by: str = "policy") -> dict[str, list[dict]]:
     """``by="policy"``: runs of one task and policy form a group (seeds, drawn as mean +- std); ``"run"``: one
-    group per run."""
+    group per run, named by its bank and first segment for a banked run (``bank: segment``)."""
     groups: dict[str, list[dict]] = {}
     for r in runs:
-        key = f"{r['policy']} on {r['task']}" if by == "policy" else f"{r['name']} ({r['policy']} on {r['task']})"
+        name = f"{r['bank']}: {r['name']}" if r.get("bank") else r["name"]
+        key = f"{r['policy']} on {r['task']}" if by == "policy" else f"{name} ({r['policy']} on {r['task']})"
         groups.setdefault(key, []).append(r)
     return groups

@@ -16,7 +16,7 @@ from conftest import run_script as run
 from loco_warp.cli import unique_paths
 from loco_warp.evaluation import EpisodeRecorder, aggregate, episode_quotas, run_episodes, summarize
 from loco_warp.plotting import curve_x, mean_band
-from loco_warp.runs import chain_runs, find_runs, read_run
+from loco_warp.runs import chain_runs, find_runs, group_runs, read_run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 FAST = ["--set", "env.episode_length=40"]
@@ -542,6 +542,9 @@ def test_bank_keeps_the_newest_checkpoint_and_the_whole_curve_of_a_resumed_run(s
     assert f"In all: 4 PPO iterations, {4 * 4 * steps_per_env:,} env-steps." in (bank / "RECORD.md").read_text()
     chained = chain_runs([read_run(d) for d in find_runs([str(bank)])])
     assert len(chained) == 1 and chained[0]["chained"] == [os.path.basename(runs[0]), "child"]
+    assert chained[0]["bank"] == "proprio_mlp" and read_run(runs[0])["bank"] is None  # a run outside a bank
+    (label,) = group_runs(chained, by="run")
+    assert label.startswith(f"proprio_mlp: {os.path.basename(runs[0])} (proprio_mlp on thin_walls)")
     steps = chained[0]["curves"]["Episode/return"][0] if "Episode/return" in chained[0]["curves"] else None
     assert steps is None or (np.diff(steps) > 0).all()
     # a corrupt source is refused in one line and the bank is left as it was
