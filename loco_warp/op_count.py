@@ -25,25 +25,27 @@ PARTS = ("_check_state", "_update_contacts", "_check_terminations", "_compute_re
 OWN = "step (own)"
 
 
+def _ranged(f, label: str):
+    """``f`` called inside the profiler range ``PART::<label>`` (what :func:`_count` credits its ops to)."""
+    from torch.profiler import record_function
+
+    def g(*a, **k):
+        with record_function("PART::" + label):
+            return f(*a, **k)
+    return g
+
+
 @contextlib.contextmanager
 def _labelled(env):
     """Wrap the :data:`PARTS` of ``env`` and its reset events in profiler ranges ``PART::<label>``; undone after."""
-    from torch.profiler import record_function
-
-    def wrap(f, label):
-        def g(*a, **k):
-            with record_function("PART::" + label):
-                return f(*a, **k)
-        return g
-
     saved = {name: getattr(env, name) for name in PARTS}
     own = {name: env.__dict__[name] for name in PARTS if name in env.__dict__}  # instance attributes (action_map)
     funcs = [(ev, ev.func) for ev in env._reset_events]
     try:
         for name, f in saved.items():
-            setattr(env, name, wrap(f, name))
+            setattr(env, name, _ranged(f, name))
         for ev, f in funcs:
-            ev.func = wrap(f, f"event:{getattr(f, '__name__', 'event')}")
+            ev.func = _ranged(f, f"event:{getattr(f, '__name__', 'event')}")
         yield
     finally:
         for name in saved:
@@ -110,19 +112,10 @@ ROLLOUT_PARTS = ("act: actor", "act: critic", "act (own)", "env.step", "process_
 def _labelled_rollout(runner):
     """Profiler ranges ``PART::act: actor`` / ``PART::act: critic`` around the policy's forward passes; undone
     after."""
-    from torch.profiler import record_function
-
     modules = [(runner.alg.actor, "act: actor"), (runner.alg.critic, "act: critic")]
-
-    def wrap(f, label):
-        def g(*a, **k):
-            with record_function("PART::" + label):
-                return f(*a, **k)
-        return g
-
     try:
         for m, label in modules:
-            m.forward = wrap(m.forward, label)  # an instance attribute: nn.Module.__call__ calls it
+            m.forward = _ranged(m.forward, label)  # an instance attribute: nn.Module.__call__ calls it
         yield
     finally:
         for m, _ in modules:
@@ -132,7 +125,8 @@ def _labelled_rollout(runner):
 def rollout_op_counts(runner, warmup: int = 3) -> dict:
     """Top-level torch ops of one rollout step as rsl-rl's ``OnPolicyRunner.learn`` runs it (``alg.act``, the env
     step, ``alg.process_env_step``, ``logger.process_env_step``) in which no episode ends, after ``warmup`` steps:
-    ``{"total", "parts": {part: ops}, "host_copies"}`` with the parts of :data:`ROLLOUT_PARTS`. The Mamba scan is a
+    ``{"total", "parts": {part: ops}, "host_copies", "episode_ended"}`` with the parts of :data:`ROLLOUT_PARTS`
+    (``episode_ended``: every one of three tries ended an episode, so the count holds a reset). The Mamba scan is a
     Warp kernel on CUDA and a C function on the CPU, no torch op either way; the ops around it may differ by
     device. ``logger`` counts nothing for a runner without a log folder (rsl-rl's logger then keeps no sums).
     Empties the runner's rollout storage after every step."""
@@ -165,7 +159,8 @@ def rollout_op_counts(runner, warmup: int = 3) -> dict:
                 parts, copies = _count(step)
                 if not bool(state["dones"].any()):
                     break
-    return {"total": sum(parts.values()), "parts": dict(parts.most_common()), "host_copies": copies}
+    return {"total": sum(parts.values()), "parts": dict(parts.most_common()), "host_copies": copies,
+            "episode_ended": bool(state["dones"].any())}
 
 
 def format_op_counts(counts: dict) -> str:

@@ -171,7 +171,8 @@ def count_ops(env_cfg, train_cfg) -> None:
     print(format_op_counts(counts))
     runner, _ = make_runner(env, train_cfg, log_dir=None)
     rollout = rollout_op_counts(runner)
-    print(f"\npolicy {train_cfg.policy} | top-level torch ops of one rollout step (no episode ends)")
+    ended = " (an episode ended: it holds a reset)" if rollout["episode_ended"] else " (no episode ends)"
+    print(f"\npolicy {train_cfg.policy} | top-level torch ops of one rollout step{ended}")
     for part, ops in rollout["parts"].items():
         print(f"{part:<28} {ops:>9}")
     print(f"{'total':<28} {rollout['total']:>9}")
