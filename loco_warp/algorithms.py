@@ -19,6 +19,7 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
+from .act_graph import ActGraph
 from .models.actor_critic import TokenModel
 from .models.shared import SharedValueHead
 from .models.storage import PackedRolloutStorage
@@ -46,11 +47,14 @@ class LocoPPO(PPO):
       :meth:`construct_algorithm` builds the storage), not rsl-rl's padded trajectory pieces.
     * ``noise_std_final`` / ``noise_std_iterations``: :meth:`anneal_noise` (docs/design.md#action-noise-ceiling).
     * ``noise_std_restart``: :meth:`restart_noise`, called by the runner when it resumes a run.
+    * ``cuda_graph_act``: :meth:`act` replays the act step from one CUDA graph
+      (:class:`~loco_warp.act_graph.ActGraph`; eagerly through the same buffers on the CPU); refused with
+      ``torch.compile`` (:meth:`compile`).
     """
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
                  packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
-                 noise_std_restart: float = 0.0, **kwargs) -> None:
+                 noise_std_restart: float = 0.0, cuda_graph_act: bool = False, **kwargs) -> None:
         want = self.storage_class(actor, packed_trajectories)
         if isinstance(storage, PackedRolloutStorage) != (want is PackedRolloutStorage):
             raise TypeError(f"{type(self).__name__}(packed_trajectories={packed_trajectories}) needs a "
@@ -65,6 +69,37 @@ class LocoPPO(PPO):
         super().__init__(actor, critic, storage, **kwargs)
         self.optimizer.register_step_pre_hook(lambda optimizer, args, kwargs: self.bound_learning_rate())
         self.bound_learning_rate()
+        self.act_graph = ActGraph(self.actor, self.critic) if cuda_graph_act else None
+        """The act step's graph with ``cuda_graph_act``, else None (rsl-rl's eager act)."""
+
+    def act(self, obs: TensorDict) -> torch.Tensor:
+        """rsl-rl's ``act``; with ``cuda_graph_act`` computed by :attr:`act_graph`: the same transition (actions,
+        values, log-prob, distribution parameters, the hidden states that went into the step, the observations)
+        and the same recurrent states carried to the next step. The transition's tensors other than the actions
+        are the graph's buffers, valid until the next act (``process_env_step`` stores them before); the actions
+        returned are a copy, the env's to keep."""
+        if self.act_graph is None:
+            return super().act(obs)
+        if self.actor is not self.act_graph.actor or self.critic is not self.act_graph.critic:
+            raise ValueError("cuda_graph_act captures the eager act step; the actor or critic was replaced "
+                             "(torch.compile?) after the algorithm was built")
+        step = self.act_graph(obs)
+        t = self.transition
+        t.hidden_states = step.hidden_states
+        t.actions = step.actions.clone()
+        t.values = step.values
+        t.actions_log_prob = step.actions_log_prob
+        t.distribution_params = step.distribution_params
+        t.observations = obs
+        return t.actions
+
+    def compile(self, mode: str | None = None) -> None:
+        """rsl-rl's ``compile``; ValueError for a mode with ``cuda_graph_act`` (its graph captures the eager
+        modules)."""
+        if mode is not None and getattr(self, "act_graph", None) is not None:
+            raise ValueError(f"train.ppo.cuda_graph_act and torch_compile_mode={mode!r} do not combine: the act "
+                             f"step's CUDA graph captures the eager actor and critic; drop one of them")
+        super().compile(mode)
 
     @staticmethod
     def storage_class(actor, packed_trajectories: bool = True) -> type[RolloutStorage]:

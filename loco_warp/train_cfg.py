@@ -208,6 +208,12 @@ class PPOCfg:
     """When a run resumes from a checkpoint: set the learned std to this value and let the ceiling fall from it to
     ``noise_std_final`` again over ``noise_std_iterations`` updates (a new exploration phase). 0 = off: the resumed
     run keeps the checkpoint's std and the ceiling's schedule goes on where it was."""
+    cuda_graph_act: bool = False
+    """Replay the rollout's act step (actor forward and sampling, critic value, log-prob, distribution parameters,
+    the recurrent state carried on) from one CUDA graph captured at the first step, instead of launching its
+    couple of hundred torch ops every control step (:class:`~loco_warp.act_graph.ActGraph`); the env step is not
+    in it. Same transitions and states; on the CPU the same code runs eagerly. Not with ``torch.compile``.
+    Off until timed (docs/benchmarking.md#the-act-step-as-one-cuda-graph)."""
 
 
 @dataclass(kw_only=True)
@@ -308,6 +314,7 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
             "noise_std_final": p.noise_std_final,
             "noise_std_iterations": p.noise_std_iterations,
             "noise_std_restart": p.noise_std_restart,
+            "cuda_graph_act": p.cuda_graph_act,
         },
         "actor": actor,
         "critic": critic,
