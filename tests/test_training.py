@@ -92,3 +92,20 @@ def test_proprio_normalization_learns_from_the_rollouts_and_is_saved(small_env, 
     assert norm.std.min() > 0 and not torch.equal(norm.mean, torch.zeros_like(norm.mean))
     saved = torch.load(tmp_path / "model_1.pt", weights_only=False)["actor_state_dict"]
     assert torch.equal(saved["proprio_norm._mean"].squeeze(0), norm.mean)
+
+
+def test_cuda_graph_act_trains_through_the_runner(small_env, tmp_path):
+    """train.ppo.cuda_graph_act=True reaches the algorithm, rsl-rl's runner rolls out through the act step's graph
+    (eagerly through its buffers on the CPU, under the rollout's inference mode) and PPO still trains; the buffers
+    are built once, not per iteration."""
+    cfg = TrainCfg(policy="mamba", num_steps_per_env=8, save_interval=1,
+                   model=ModelCfg(d_model=32, proprio_hidden=(32,), head_hidden=(32,)))
+    cfg.ppo.cuda_graph_act = True
+    runner, rsl_cfg = make_runner(small_env, cfg, log_dir=str(tmp_path))
+    assert rsl_cfg["algorithm"]["cuda_graph_act"] is True and runner.alg.act_graph is not None
+    before = {k: v.clone() for k, v in runner.alg.get_policy().state_dict().items()}
+    runner.learn(2)
+    after = runner.alg.get_policy().state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    assert runner.alg.act_graph.captures == 1
+    assert all(torch.isfinite(s).all() for s in runner.alg.actor.hidden_state)
