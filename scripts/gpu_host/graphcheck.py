@@ -3,10 +3,11 @@ host has none), then both timed.
 
     python scripts/gpu_host/graphcheck.py [--num_envs 1024] [--steps 48] [--time_steps 50] [--device cuda]
 
-Run from the repository root with it on PYTHONPATH (scripts/gpu_host/env.sh sets it). For each case (the default
-mamba with its shared trunk; the mamba with a separate recurrent critic and proprio normalization; the
-transformer) it builds two algorithms with the same weights through the trainer's own config path
-(``TrainCfg`` -> ``to_rsl_rl`` -> ``construct_algorithm``), one eager and one with ``cuda_graph_act``, on
+Run from the repository root with it on PYTHONPATH (scripts/gpu_host/env.sh sets it). For each case of
+:data:`CASES` (the default mamba with its shared trunk; the mamba with a separate recurrent critic and proprio
+normalization; the transformer; the mamba under bf16 autocast) it builds two algorithms with the same weights
+through the trainer's own config path (``TrainCfg`` -> ``to_rsl_rl`` -> ``construct_algorithm``), one eager and
+one with ``cuda_graph_act``, on
 synthetic observations of the ``thin_obstacle`` task's shapes (proprio ``[N, 93]``, depth ``[N, 4, 64, 64]``),
 and runs ``--steps`` rollout steps through ``act`` and ``process_env_step`` from the same state, the same
 observations and the same episode ends (5% of the envs a step); halfway every parameter is changed in place (as
@@ -52,6 +53,7 @@ CASES = {
     "mamba": {"policy": "mamba", "shared_trunk": True, "model": {}},
     "mamba_separate_norm": {"policy": "mamba", "shared_trunk": False, "model": {"proprio_normalization": True}},
     "transformer": {"policy": "transformer", "shared_trunk": True, "model": {}},
+    "mamba_amp": {"policy": "mamba", "shared_trunk": True, "model": {}, "mixed_precision": True},
 }
 """Checked configurations: TrainCfg fields and ModelCfg overrides."""
 TOLERANCE = {"atol": 1e-5, "rtol": 1e-4}
@@ -67,7 +69,7 @@ def synthetic_obs(n: int, device: str, step: int) -> TensorDict:
 def build(case: dict, n: int, device: str, graph: bool, num_steps: int, seed: int = 0):
     """An algorithm built the way the trainer builds it (``construct_algorithm`` of the configured class)."""
     cfg = TrainCfg(policy=case["policy"], shared_trunk=case["shared_trunk"], num_steps_per_env=num_steps,
-                   model=ModelCfg(**case["model"]))
+                   mixed_precision=case.get("mixed_precision", False), model=ModelCfg(**case["model"]))
     cfg.ppo.cuda_graph_act = graph
     rsl = {**to_rsl_rl(cfg, n), "multi_gpu": None}
     env = SimpleNamespace(num_envs=n, num_actions=NUM_ACTIONS)
