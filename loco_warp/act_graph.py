@@ -187,13 +187,24 @@ class ActGraph:
                                                                  for m in self.models)))
         self._key = self._signature(obs)
         self.captures += 1
-        if device.type == "cuda":
-            try:
-                self._capture(obs, device)
-            except Exception as e:
-                self.reset()
-                raise RuntimeError(f"cuda_graph_act: capturing the act step failed ({type(e).__name__}: {e}); "
-                                   f"train with train.ppo.cuda_graph_act=False") from e
+        if not self._capturable(device):
+            return
+        # The warm-up runs and the capture leave each recurrent model carrying the capture's output state, whose
+        # values no kernel has written yet: the state carried into this step is put back before it is loaded.
+        carried = [m.hidden_state for m in self.recurrent]
+        try:
+            self._capture(obs, device)
+        except Exception as e:
+            self.reset()
+            raise RuntimeError(f"cuda_graph_act: capturing the act step failed ({type(e).__name__}: {e}); "
+                               f"train with train.ppo.cuda_graph_act=False") from e
+        finally:
+            for model, state in zip(self.recurrent, carried, strict=True):
+                model.hidden_state = state
+
+    @staticmethod
+    def _capturable(device: torch.device) -> bool:
+        return device.type == "cuda"
 
     def _capture(self, obs: TensorDict, device: torch.device) -> None:
         """Warm the step up on a side stream, then capture it there (torch.cuda.graphs' recipe)."""

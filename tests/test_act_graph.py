@@ -150,9 +150,74 @@ def _storage_equal(a, b) -> bool:
     return all(_equal(sa[name], sb[name], none_is_zero=True) for name in sa)
 
 
-def test_graph_act_rebuilds_when_its_inputs_change():
+class _FakeGraph:
+    """A captured graph's stand-in on the CPU: ``replay`` recomputes the step and puts it into the very output
+    tensors the capture returned (a replay rewrites the graph's output memory)."""
+
+    def __init__(self, act_graph: ActGraph, out):
+        self.act_graph, self.out = act_graph, out
+
+    def replay(self):
+        with torch.inference_mode():
+            _set(self.out, self.act_graph._step())
+
+
+def _set(dst, src):
+    if isinstance(dst, tuple):
+        for d, s_ in zip(dst, src, strict=True):
+            _set(d, s_)
+    else:
+        dst.set_(src)
+
+
+def _fake_capture(self, obs, device):
+    """ActGraph._capture on the CPU: the warm-ups and the capture run the step (the RNG put back, as the noise of a
+    real capture is no draw of the eager generator), and the capture's outputs hold nothing yet (NaN), as no
+    kernel runs while a graph is captured."""
+    rng = torch.get_rng_state()
+    self._load(obs)
+    with torch.inference_mode():
+        for _ in range(self.num_warmup):
+            self._step()
+        out = self._step()
+        _set(out, _tree_map(out, lambda t: torch.full_like(t, float("nan"))))
+    torch.set_rng_state(rng)
+    self.graph, self._out = _FakeGraph(self, out), out
+
+
+def _tree_map(x, fn):
+    return tuple(_tree_map(y, fn) for y in x) if isinstance(x, tuple) else fn(x)
+
+
+@pytest.fixture
+def fake_capture(monkeypatch):
+    """Run ActGraph's capture path on the CPU with :func:`_fake_capture` in place of torch.cuda.graph."""
+    monkeypatch.setattr(ActGraph, "_capturable", staticmethod(lambda device: True))
+    monkeypatch.setattr(ActGraph, "_capture", _fake_capture)
+
+
+@pytest.mark.parametrize("policy,shared", [("mamba", True), ("mamba", False), ("transformer", True)])
+def test_captured_path_equals_eager_act(fake_capture, policy, shared):
+    """The capture path's bookkeeping (outputs that a replay rewrites in place, the state carried into the first
+    step put back after the capture left the capture's unwritten output state on the models) gives the eager
+    act's transitions, states and updates."""
+    n, t = 6, 5
+    eager = _ppo(policy, shared, True, n, t, graph=False)
+    graph = _ppo(policy, shared, True, n, t, graph=True)
+    a, b = _run(eager, n, t), _run(graph, n, t)
+    assert isinstance(graph.act_graph.graph, _FakeGraph) and graph.act_graph.captures == 1
+    for i, (ra, rb) in enumerate(zip(a, b, strict=True)):
+        for k in ra:
+            same = _storage_equal(ra[k], rb[k]) if k == "storage" else _equal(ra[k], rb[k], k == "state_in")
+            assert same, (i, k)
+
+
+@pytest.mark.parametrize("capture", [False, True], ids=["eager", "fake_capture"])
+def test_graph_act_rebuilds_when_its_inputs_change(request, capture):
     """A new batch size, a parameter that moved and a mode change rebuild the buffers (a capture on CUDA); the
     step after each is still the eager one (a carried state of another batch size counts as none)."""
+    if capture:
+        request.getfixturevalue("fake_capture")
     eager, graph = _ppo(graph=False), _ppo(graph=True)
 
     def both(obs, seed):
