@@ -33,7 +33,9 @@ Contract of a call ``graph(obs)`` (:class:`ActStep`):
 
 On CUDA the first call (and every rebuild) warms the step up on a side stream (``num_warmup`` eager runs:
 lazy initialisations, Warp module loads) before capturing it there, as ``torch.cuda.graphs`` documents; the
-sampling noise comes from torch's graph-safe generator, new at every replay.
+sampling noise comes from torch's graph-safe generator, new at every replay. The Mamba layers' Warp kernels run on
+torch's stream and are captured with the rest; the capture is registered with Warp
+(:func:`~loco_warp.models.scan.warp_capture`), which keeps their modules loaded while the graph lives.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from itertools import chain
 import torch
 from tensordict import TensorDict
 
+from .models.scan import warp_capture
 from .models.shared import SharedValueHead
 
 
@@ -89,6 +92,7 @@ class ActGraph:
         self._groups = self._read_groups()
         self.graph: torch.cuda.CUDAGraph | None = None
         """The captured graph (None on the CPU and before the first call)."""
+        self._warp_graph = None  # Warp's record of the capture: keeps the Warp modules the graph launches loaded
         self.captures = 0
         """Builds of the buffers (and captures, on CUDA) so far."""
         self._key = None
@@ -112,7 +116,9 @@ class ActGraph:
 
     def reset(self) -> None:
         """Drop the buffers and the graph: the next call builds and captures again."""
-        self.graph, self._out, self._key, self._obs, self._state_in = None, None, None, None, []
+        if isinstance(self.graph, torch.cuda.CUDAGraph):  # a replay may still run, on kernels only it keeps loaded
+            torch.cuda.synchronize()
+        self.graph, self._warp_graph, self._out, self._key, self._obs, self._state_in = (None,) * 5 + ([],)
 
     # --- one step ----------------------------------------------------------------------------------
     def __call__(self, obs: TensorDict) -> ActStep:
@@ -219,10 +225,12 @@ class ActGraph:
             current.wait_stream(stream)
             graph = torch.cuda.CUDAGraph()
             # The generator's graph-safe state is made at the first capture: outside inference mode, so that a
-            # later capture in or out of it may update it (pytorch/pytorch#166792).
-            with torch.inference_mode(False), torch.cuda.graph(graph, stream=stream), torch.inference_mode():
+            # later capture in or out of it may update it (pytorch/pytorch#166792). The Mamba layers' Warp
+            # kernels are captured with torch's (warp_capture: registered with Warp, their modules kept loaded).
+            with (torch.inference_mode(False), torch.cuda.graph(graph, stream=stream), warp_capture(stream) as warp,
+                  torch.inference_mode()):
                 out = self._step()
-        self.graph, self._out = graph, out
+        self.graph, self._warp_graph, self._out = graph, warp.graph, out
 
 
 def _tree(out, fn):

@@ -36,6 +36,10 @@ WarpTiledScan on CUDA when ``N == 16`` (the compiled state width) and the inputs
 
 from __future__ import annotations
 
+import contextlib
+import inspect
+from types import SimpleNamespace
+
 import torch
 import torch.nn.functional as F
 import warp as wp
@@ -570,11 +574,52 @@ def set_fast_math(enabled: bool) -> None:
         wp.set_module_options({"fast_math": bool(enabled)}, module=__name__)
 
 
+_CAPTURE_STREAMS: dict[int, wp.Stream] = {}
+"""Warp streams of the torch streams a :func:`warp_capture` is open on, by CUDA stream handle."""
+
+
+def _torch_stream_scope():
+    """``wp.ScopedStream`` on torch's current stream. Outside a capture it first waits for the work queued on
+    Warp's own stream (as ``ScopedStream`` does by default); inside a torch CUDA-graph capture it does not (a
+    capturing stream may not wait on an event recorded outside the capture) and uses the Warp stream that
+    :func:`warp_capture` registered, if any."""
+    ts = torch.cuda.current_stream()
+    if not torch.cuda.is_current_stream_capturing():
+        return wp.ScopedStream(wp.stream_from_torch(ts))
+    ws = _CAPTURE_STREAMS.get(ts.cuda_stream)
+    return wp.ScopedStream(ws if ws is not None else wp.stream_from_torch(ts), sync_enter=False)
+
+
+@contextlib.contextmanager
+def warp_capture(torch_stream: torch.cuda.Stream):
+    """Open inside ``torch.cuda.graph(graph, stream=torch_stream)`` around code that launches this module's (and
+    :mod:`~loco_warp.models.causal_conv`'s) Warp kernels: the capture is registered with Warp as an external one,
+    so Warp keeps the modules the captured launches use loaded (a module rebuilt later, e.g. by new kernels or
+    options, does not unload them) for as long as the Warp graph lives. Yields a namespace whose ``graph`` is that
+    Warp graph after the block; keep it as long as the torch graph."""
+    wp.init()
+    ws = wp.stream_from_torch(torch_stream)
+    mode = ({"capture_mode": wp.CaptureMode.GLOBAL}  # torch.cuda.graph's default capture mode
+            if "capture_mode" in inspect.signature(wp.capture_begin).parameters else {})
+    wp.capture_begin(stream=ws, external=True, **mode)
+    _CAPTURE_STREAMS[torch_stream.cuda_stream] = ws
+    held = SimpleNamespace(graph=None)
+    try:
+        yield held
+    except BaseException:
+        with contextlib.suppress(Exception):
+            wp.capture_end(stream=ws)
+        raise
+    else:
+        held.graph = wp.capture_end(stream=ws)
+    finally:
+        _CAPTURE_STREAMS.pop(torch_stream.cuda_stream, None)
+
+
 def _launch(kernel, dim, inputs, device):
     with wp.ScopedDevice(device):
-        stream = wp.stream_from_torch(torch.cuda.current_stream()) if device.startswith("cuda") else None
-        if stream is not None:
-            with wp.ScopedStream(stream):
+        if device.startswith("cuda"):
+            with _torch_stream_scope():
                 wp.launch(kernel, dim=dim, inputs=inputs)
         else:
             wp.launch(kernel, dim=dim, inputs=inputs)
@@ -585,7 +630,7 @@ def _launch_tiled(kernel, blocks, block_dim: int, inputs, device):
     cooperative fibers (``warp.config.enable_cpu_blocks``, switched on for this launch only)."""
     with wp.ScopedDevice(device):
         if device.startswith("cuda"):
-            with wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream())):
+            with _torch_stream_scope():
                 wp.launch_tiled(kernel, dim=blocks, inputs=inputs, block_dim=block_dim)
             return
         old, wp.config.enable_cpu_blocks = wp.config.enable_cpu_blocks, True

@@ -12,7 +12,8 @@ synthetic observations of the ``thin_obstacle`` task's shapes (proprio ``[N, 93]
 and runs ``--steps`` rollout steps through ``act`` and ``process_env_step`` from the same state, the same
 observations and the same episode ends (5% of the envs a step); halfway every parameter is changed in place (as
 an optimizer step), the learned std is set (as the noise ceiling's clamp) and the proprio normalization's running
-statistics are updated (as after an update), the same in both.
+statistics are updated (as after an update), the same in both, and on CUDA the scan's Warp module is rebuilt (as
+a second model or a lever in the same process does), which must not unload the kernels the graph replays.
 
 The graph samples its noise from torch's graph-safe generator, so its sampled actions are not the eager ones;
 what is compared is what does not depend on the noise, and the noise itself is checked:
@@ -130,6 +131,19 @@ def _perturb(algs, step: int) -> None:
         alg._raw_critic.update_normalization(obs)
 
 
+def _reload_warp_modules(device: str) -> None:
+    """Rebuild the scan's Warp module twice (fast math on, then back off), as a second model or a lever does in the
+    same process: the module the graph was captured with must stay loaded for it (scan.warp_capture)."""
+    import warp as wp
+
+    from loco_warp.models import scan
+
+    fast = bool(wp.get_module_options(scan.__name__).get("fast_math", False))
+    for value in (not fast, fast):
+        scan.set_fast_math(value)
+        wp.load_module(scan.__name__, device=device)
+
+
 def check(case: dict, n: int, steps: int, device: str, num_steps: int = 24, done_rate: float = 0.05) -> Diffs:
     """Run ``steps`` rollout steps eager and graphed from the same state; see the module docstring."""
     eager = build(case, n, device, graph=False, num_steps=num_steps)
@@ -142,6 +156,8 @@ def check(case: dict, n: int, steps: int, device: str, num_steps: int = 24, done
         for step in range(steps):
             if step == steps // 2:
                 _perturb((eager, graph), step)
+                if device.startswith("cuda"):
+                    _reload_warp_modules(device)
             obs = synthetic_obs(n, device, step)
             out = {}
             for name, alg in (("eager", eager), ("graph", graph)):
