@@ -35,7 +35,7 @@ On CUDA the first call (and every rebuild) warms the step up on a side stream (`
 lazy initialisations, Warp module loads) before capturing it there, as ``torch.cuda.graphs`` documents; the
 sampling noise comes from torch's graph-safe generator, new at every replay. The Mamba layers' Warp kernels run on
 torch's stream and are captured with the rest; the capture is registered with Warp
-(:func:`~loco_warp.models.scan.warp_capture`), which keeps their modules loaded while the graph lives.
+(:class:`~loco_warp.models.scan.WarpCapture`), which keeps their modules loaded while the graph lives.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from itertools import chain
 import torch
 from tensordict import TensorDict
 
-from .models.scan import warp_capture
+from .models.scan import WarpCapture
 from .models.shared import SharedValueHead
 
 
@@ -224,11 +224,11 @@ class ActGraph:
                     self._step()
             current.wait_stream(stream)
             graph = torch.cuda.CUDAGraph()
-            # The generator's graph-safe state is made at the first capture: outside inference mode, so that a
-            # later capture in or out of it may update it (pytorch/pytorch#166792). The Mamba layers' Warp
-            # kernels are captured with torch's (warp_capture: registered with Warp, their modules kept loaded).
-            with (torch.inference_mode(False), torch.cuda.graph(graph, stream=stream), warp_capture(stream) as warp,
-                  torch.inference_mode()):
+            # The Mamba layers' Warp kernels are captured with torch's (WarpCapture: registered with Warp, their
+            # modules kept loaded). The generator's graph-safe state is made at the first capture: outside
+            # inference mode, so that a later capture in or out of it may update it (pytorch/pytorch#166792).
+            warp = WarpCapture(stream)
+            with torch.inference_mode(False), torch.cuda.graph(graph, stream=stream), warp, torch.inference_mode():
                 out = self._step()
         self.graph, self._warp_graph, self._out = graph, warp.graph, out
 

@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import contextlib
 import inspect
-from types import SimpleNamespace
 
 import torch
 import torch.nn.functional as F
@@ -575,14 +574,14 @@ def set_fast_math(enabled: bool) -> None:
 
 
 _CAPTURE_STREAMS: dict[int, wp.Stream] = {}
-"""Warp streams of the torch streams a :func:`warp_capture` is open on, by CUDA stream handle."""
+"""Warp streams of the torch streams a :class:`WarpCapture` is open on, by CUDA stream handle."""
 
 
 def _torch_stream_scope():
     """``wp.ScopedStream`` on torch's current stream. Outside a capture it first waits for the work queued on
     Warp's own stream (as ``ScopedStream`` does by default); inside a torch CUDA-graph capture it does not (a
     capturing stream may not wait on an event recorded outside the capture) and uses the Warp stream that
-    :func:`warp_capture` registered, if any."""
+    :class:`WarpCapture` registered, if any."""
     ts = torch.cuda.current_stream()
     if not torch.cuda.is_current_stream_capturing():
         return wp.ScopedStream(wp.stream_from_torch(ts))
@@ -590,30 +589,34 @@ def _torch_stream_scope():
     return wp.ScopedStream(ws if ws is not None else wp.stream_from_torch(ts), sync_enter=False)
 
 
-@contextlib.contextmanager
-def warp_capture(torch_stream: torch.cuda.Stream):
+class WarpCapture:
     """Open inside ``torch.cuda.graph(graph, stream=torch_stream)`` around code that launches this module's (and
     :mod:`~loco_warp.models.causal_conv`'s) Warp kernels: the capture is registered with Warp as an external one,
     so Warp keeps the modules the captured launches use loaded (a module rebuilt later, e.g. by new kernels or
-    options, does not unload them) for as long as the Warp graph lives. Yields a namespace whose ``graph`` is that
-    Warp graph after the block; keep it as long as the torch graph."""
-    wp.init()
-    ws = wp.stream_from_torch(torch_stream)
-    mode = ({"capture_mode": wp.CaptureMode.GLOBAL}  # torch.cuda.graph's default capture mode
-            if "capture_mode" in inspect.signature(wp.capture_begin).parameters else {})
-    wp.capture_begin(stream=ws, external=True, **mode)
-    _CAPTURE_STREAMS[torch_stream.cuda_stream] = ws
-    held = SimpleNamespace(graph=None)
-    try:
-        yield held
-    except BaseException:
-        with contextlib.suppress(Exception):
-            wp.capture_end(stream=ws)
-        raise
-    else:
-        held.graph = wp.capture_end(stream=ws)
-    finally:
-        _CAPTURE_STREAMS.pop(torch_stream.cuda_stream, None)
+    options, does not unload them) for as long as the Warp graph lives; the launches use one Warp stream for
+    ``torch_stream``, made here (make this object before the capture begins). After the block, ``graph`` is that
+    Warp graph: keep it as long as the torch graph."""
+
+    def __init__(self, torch_stream: torch.cuda.Stream):
+        wp.init()
+        self.torch_stream = torch_stream
+        self.stream = wp.stream_from_torch(torch_stream)  # registers the stream with Warp, outside the capture
+        self.graph = None
+
+    def __enter__(self) -> WarpCapture:
+        mode = ({"capture_mode": wp.CaptureMode.GLOBAL}  # torch.cuda.graph's default capture mode
+                if "capture_mode" in inspect.signature(wp.capture_begin).parameters else {})
+        wp.capture_begin(stream=self.stream, external=True, **mode)
+        _CAPTURE_STREAMS[self.torch_stream.cuda_stream] = self.stream
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        _CAPTURE_STREAMS.pop(self.torch_stream.cuda_stream, None)
+        if exc_type is None:
+            self.graph = wp.capture_end(stream=self.stream)
+        else:
+            with contextlib.suppress(Exception):
+                wp.capture_end(stream=self.stream)
 
 
 def _launch(kernel, dim, inputs, device):

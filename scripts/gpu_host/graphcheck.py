@@ -133,7 +133,7 @@ def _perturb(algs, step: int) -> None:
 
 def _reload_warp_modules(device: str) -> None:
     """Rebuild the scan's Warp module twice (fast math on, then back off), as a second model or a lever does in the
-    same process: the module the graph was captured with must stay loaded for it (scan.warp_capture)."""
+    same process: the module the graph was captured with must stay loaded for it (scan.WarpCapture)."""
     import warp as wp
 
     from loco_warp.models import scan
