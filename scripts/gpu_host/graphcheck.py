@@ -224,8 +224,8 @@ def check(case: dict, n: int, steps: int, device: str, num_steps: int = 24, done
 
 def time_act(case: dict, n: int, device: str, steps: int, rounds: int = 3) -> dict[str, float]:
     """ms per act step, eager and graphed (median over ``rounds`` alternating rounds of ``steps`` calls)."""
-    algs = {"eager": build(case, n, device, graph=False, num_steps=24),
-            "graph": build(case, n, device, graph=True, num_steps=24)}
+    algs = {"eager": build(case, n, device, graph=False, num_steps=1),  # no rollout is stored: a 1-step storage
+            "graph": build(case, n, device, graph=True, num_steps=1)}
     obs = synthetic_obs(n, device, 0)
     times: dict[str, list[float]] = {k: [] for k in algs}
     with torch.inference_mode():
