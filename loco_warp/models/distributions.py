@@ -38,7 +38,11 @@ class TanhGaussianDistribution(GaussianDistribution):
         super().__init__(output_dim, init_std=init_std, std_range=std_range, std_type="log", **kw)
 
     def sample(self) -> torch.Tensor:
-        return torch.tanh(self._distribution.sample().clamp(-SAMPLE_BOUND, SAMPLE_BOUND))
+        # mean + std * N(0, 1) rather than torch.normal, whose check of std >= 0 reads the GPU back: no host
+        # sync in the rollout, and capturable in a CUDA graph (train.ppo.cuda_graph_act).
+        d = self._distribution
+        u = d.loc + d.scale * torch.randn_like(d.loc)
+        return torch.tanh(u.clamp(-SAMPLE_BOUND, SAMPLE_BOUND))
 
     def deterministic_output(self, mlp_output: torch.Tensor) -> torch.Tensor:
         return torch.tanh(MEAN_BOUND * torch.tanh(mlp_output / MEAN_BOUND))
