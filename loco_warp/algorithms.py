@@ -48,13 +48,13 @@ class LocoPPO(PPO):
     * ``noise_std_final`` / ``noise_std_iterations``: :meth:`anneal_noise` (docs/design.md#action-noise-ceiling).
     * ``noise_std_restart``: :meth:`restart_noise`, called by the runner when it resumes a run.
     * ``cuda_graph_act``: :meth:`act` replays the act step from one CUDA graph
-      (:class:`~loco_warp.act_graph.ActGraph`; eagerly through the same buffers on the CPU); refused with
-      ``torch.compile`` (:meth:`compile`).
+      (:class:`~loco_warp.act_graph.ActGraph`; True: eagerly through the same buffers on the CPU; None: on a CUDA
+      device only); with ``torch.compile`` refused (True) or dropped (None) by :meth:`compile`.
     """
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
                  packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
-                 noise_std_restart: float = 0.0, cuda_graph_act: bool = False, **kwargs) -> None:
+                 noise_std_restart: float = 0.0, cuda_graph_act: bool | None = None, **kwargs) -> None:
         want = self.storage_class(actor, packed_trajectories)
         if isinstance(storage, PackedRolloutStorage) != (want is PackedRolloutStorage):
             raise TypeError(f"{type(self).__name__}(packed_trajectories={packed_trajectories}) needs a "
@@ -69,8 +69,13 @@ class LocoPPO(PPO):
         super().__init__(actor, critic, storage, **kwargs)
         self.optimizer.register_step_pre_hook(lambda optimizer, args, kwargs: self.bound_learning_rate())
         self.bound_learning_rate()
+        self.cuda_graph_act_auto = cuda_graph_act is None
+        """``cuda_graph_act`` was left to the device (None): :meth:`compile` then drops the graph instead of
+        refusing."""
+        if cuda_graph_act is None:
+            cuda_graph_act = torch.device(self.device).type == "cuda"
         self.act_graph = ActGraph(self.actor, self.critic) if cuda_graph_act else None
-        """The act step's graph with ``cuda_graph_act``, else None (rsl-rl's eager act)."""
+        """The act step's graph with ``cuda_graph_act`` (None: on CUDA), else None (rsl-rl's eager act)."""
 
     def act(self, obs: TensorDict) -> torch.Tensor:
         """rsl-rl's ``act``; with ``cuda_graph_act`` computed by :attr:`act_graph`: the same transition (actions,
@@ -94,9 +99,12 @@ class LocoPPO(PPO):
         return t.actions
 
     def compile(self, mode: str | None = None) -> None:
-        """rsl-rl's ``compile``; ValueError for a mode with ``cuda_graph_act`` (its graph captures the eager
-        modules)."""
+        """rsl-rl's ``compile``. With a mode, the act step's graph (it captures the eager modules) is dropped where
+        ``cuda_graph_act`` was left to the device (None) and refused (ValueError) where it was asked for (True)."""
         if mode is not None and getattr(self, "act_graph", None) is not None:
+            if self.cuda_graph_act_auto:  # left to the device: the compiled modules run the act step eagerly
+                self.act_graph = None
+                return super().compile(mode)
             raise ValueError(f"train.ppo.cuda_graph_act and torch_compile_mode={mode!r} do not combine: the act "
                              f"step's CUDA graph captures the eager actor and critic; drop one of them")
         super().compile(mode)

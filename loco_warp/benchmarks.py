@@ -27,6 +27,7 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "amp": ("train.mixed_precision=True",),
     "compile": ("bench.torch_compile_mode=default",),
     "fast_math": ("train.model.scan.experimental.fast_math=True",),
+    "eager_act": ("train.ppo.cuda_graph_act=False",),
     "graph_act": ("train.ppo.cuda_graph_act=True",),
     "shuffle": ("train.model.scan.experimental.reduce=shuffle",),
     "split2": ("train.model.scan.experimental.state_split=2",),
@@ -37,9 +38,10 @@ LEVERS: dict[str, tuple[str, ...]] = {
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
 (:class:`BenchCfg`)) on top of the task's configs and the command line's ``--set``. ``default``: none;
 ``amp``: bf16 autocast of the policy trunk; ``compile``: ``torch.compile`` of actor and critic; ``fast_math``,
-``shuffle``, ``split2``/``split4``: the fused CUDA scan's experimental backward levers; ``graph_act``: the
-rollout's act step replayed from one CUDA graph (on the CPU the same step runs eagerly through the graph's
-buffers, so it is timed there too, with nothing to gain); ``sim_eager``: the physics substeps launched eagerly
+``shuffle``, ``split2``/``split4``: the fused CUDA scan's experimental backward levers; ``eager_act``: rsl-rl's
+eager act step in the rollout instead of its CUDA graph (the reverse lever on CUDA); ``graph_act``: the act step
+through the graph's buffers on any device (on the CPU the same step runs eagerly through them, with nothing to
+gain); ``sim_eager``: the physics substeps launched eagerly
 instead of replayed as a captured graph (the reverse lever); ``tok64``: 64 depth tokens a control step, the
 default before 16 (the reverse lever)."""
 

@@ -208,12 +208,14 @@ class PPOCfg:
     """When a run resumes from a checkpoint: set the learned std to this value and let the ceiling fall from it to
     ``noise_std_final`` again over ``noise_std_iterations`` updates (a new exploration phase). 0 = off: the resumed
     run keeps the checkpoint's std and the ceiling's schedule goes on where it was."""
-    cuda_graph_act: bool = False
+    cuda_graph_act: bool | None = None
     """Replay the rollout's act step (actor forward and sampling, critic value, log-prob, distribution parameters,
     the recurrent state carried on) from one CUDA graph captured at the first step, instead of launching its
     couple of hundred torch ops every control step (:class:`~loco_warp.act_graph.ActGraph`); the env step is not
-    in it. Same transitions and states; on the CPU the same code runs eagerly. Not with ``torch.compile``.
-    Off until timed (docs/benchmarking.md#the-act-step-as-one-cuda-graph)."""
+    in it. Same transitions and states. None (default): on for a CUDA device unless ``torch.compile`` is asked
+    for, off on the CPU (the graph's buffers would only add copies there; the rollout is faster on CUDA:
+    docs/benchmarking.md#the-act-step-as-one-cuda-graph). True: on for any device (the CPU runs the same buffers
+    eagerly), an error with ``torch.compile``; False: rsl-rl's eager act."""
 
 
 @dataclass(kw_only=True)

@@ -276,13 +276,19 @@ def test_torch_compile_and_the_lever_are_a_clear_error():
 
 
 def test_the_lever_reaches_the_algorithm_through_the_train_config():
-    """train.ppo.cuda_graph_act (off by default) -> to_rsl_rl -> construct_algorithm -> LocoPPO(cuda_graph_act)."""
+    """train.ppo.cuda_graph_act (None by default: on a CUDA device only) -> to_rsl_rl -> construct_algorithm ->
+    LocoPPO(cuda_graph_act)."""
     from types import SimpleNamespace
 
     from rsl_rl.utils import resolve_callable
 
-    assert TrainCfg().ppo.cuda_graph_act is False
-    assert to_rsl_rl(TrainCfg(), 4)["algorithm"]["cuda_graph_act"] is False
+    assert TrainCfg().ppo.cuda_graph_act is None
+    assert to_rsl_rl(TrainCfg(), 4)["algorithm"]["cuda_graph_act"] is None
+    cfg = TrainCfg(policy="mamba", model=ModelCfg(**SMALL))
+    rsl = {**to_rsl_rl(cfg, 4), "multi_gpu": None}
+    env = SimpleNamespace(num_envs=4, num_actions=12)
+    alg = resolve_callable(rsl["algorithm"]["class_name"]).construct_algorithm(_obs(4), env, rsl, "cpu")
+    assert alg.act_graph is None and alg.cuda_graph_act_auto  # left to the device: the CPU acts eagerly
     for shared in (True, False):
         cfg = TrainCfg(policy="mamba", shared_trunk=shared, model=ModelCfg(**SMALL))
         cfg.ppo.cuda_graph_act = True
@@ -297,6 +303,14 @@ def test_the_lever_reaches_the_algorithm_through_the_train_config():
         with pytest.raises(ValueError, match="do not combine"):
             resolve_callable(rsl["algorithm"]["class_name"]).construct_algorithm(
                 obs, SimpleNamespace(num_envs=4, num_actions=12), rsl, "cpu")
+
+    # Left to the device where it is on (a CUDA device; here put on by hand): torch.compile drops the graph.
+    alg = resolve_callable(rsl["algorithm"]["class_name"]).construct_algorithm(
+        obs, SimpleNamespace(num_envs=4, num_actions=12), {**rsl, "torch_compile_mode": None,
+        "algorithm": {**rsl["algorithm"], "cuda_graph_act": None}}, "cpu")
+    alg.act_graph = ActGraph(alg.actor, alg.critic)
+    alg.compile("default")
+    assert alg.act_graph is None and alg.actor is not alg._raw_actor
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
