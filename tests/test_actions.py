@@ -87,20 +87,21 @@ def test_restore_actions_takes_the_checkpoints_space(capsys):
     assert cfg.actions.space == "joint"
 
 
-def test_a_mirrored_run_trains_and_evaluates_with_its_space(tmp_path):
-    """train.py with ``env.actions.space=mirrored``, then evaluate.py on the task's default space: the checkpoint's
-    6-output space is restored (a note says so) and the episodes run."""
+def test_a_run_trains_and_evaluates_with_its_space(tmp_path):
+    """train.py with ``env.actions.space=joint`` on thin_obstacle (whose default is the mirrored space), then
+    evaluate.py on the task's default space: the checkpoint's 12-output space is restored (a note says so) and the
+    episodes run."""
     from conftest import run_script
 
     run = tmp_path / "run"
     tiny = ["--task", "thin_obstacle", "--policy", "proprio_mlp", "--device", "cpu", "--num_envs", "4"]
     r = run_script("train.py", *tiny, "--max_iterations", "1", "--log_dir", str(run), "--set",
-                   "env.camera.enabled=False", "env.actions.space=mirrored", "train.num_steps_per_env=8",
+                   "env.camera.enabled=False", "env.actions.space=joint", "train.num_steps_per_env=8",
                    "train.model.proprio_hidden=(32,)", "train.model.head_hidden=(32,)")
     assert r.returncode == 0, r.stderr[-2000:]
     r = run_script("evaluate.py", "--checkpoint", str(run), "--task", "thin_obstacle", "--device", "cpu",
                    "--num_envs", "4", "--episodes", "4", "--out", str(tmp_path / "ev"), "--set",
                    "env.camera.enabled=False", "env.episode_length=20")
     assert r.returncode == 0, r.stderr[-2000:]
-    assert "the action space of the run beside" in r.stdout and "space 'mirrored'" in r.stdout
+    assert "the action space of the run beside" in r.stdout and "space 'joint'" in r.stdout
     assert (tmp_path / "ev" / "eval.json").exists()

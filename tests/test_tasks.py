@@ -42,7 +42,7 @@ def test_every_task_builds_steps_and_has_consistent_configs(name):
     assert spec.make_env_cfg() is not spec.make_env_cfg()  # factories give fresh objects
     env = make_env(name, 4)
     for _ in range(5):
-        obs, rew, dones, extras = env.step(torch.rand(4, 12) * 2 - 1)
+        obs, rew, dones, extras = env.step(torch.rand(4, env.num_actions) * 2 - 1)
         assert obs["proprio"].shape == (4, 93) and obs["depth"].shape == (4, 4, 64, 64)
         assert torch.isfinite(obs["proprio"]).all() and torch.isfinite(obs["depth"]).all()
         assert rew.shape == (4,) and torch.isfinite(rew).all()
@@ -90,7 +90,7 @@ def test_dynamic_obstacles_move_like_the_references_and_the_fences_stay():
     for env, moves in ((dyn, True), (static, False)):
         before = env.sim.obstacle_state()[0][..., :2].clone()
         for _ in range(5):
-            env.step(torch.zeros(env.num_envs, 12))
+            env.step(torch.zeros(env.num_envs, env.num_actions))
         after = env.sim.obstacle_state()[0][..., :2]
         moved = (after - before).norm(dim=-1)  # [N, 52]
         if not moves:
@@ -108,7 +108,7 @@ def test_dynamic_obstacles_move_like_the_references_and_the_fences_stay():
     # at the 150th step of an episode a box turns back or takes a new direction
     vel = dyn.obstacle_vel.clone()
     dyn.episode_length_buf[:] = REDRAW_STEPS - 1
-    dyn.step(torch.zeros(4, 12))
+    dyn.step(torch.zeros(4, dyn.num_actions))
     changed = (dyn.obstacle_vel[:, :NUM_BOXES] - vel[:, :NUM_BOXES]).norm(dim=-1) > 1e-6
     assert changed.float().mean() > 0.3
 
@@ -145,8 +145,9 @@ def test_max_height_near_is_the_highest_sample_of_the_square():
 def test_no_robot_starts_inside_the_blocks():
     """Standing in the default pose just after a reset on the blocks: no fall in the first 5 control steps (with the
     base placed over the ground under the spawn point alone, legs started inside higher blocks and the contact
-    solver threw robots over at once)."""
-    env = make_env("thin_obstacle_rugged", 16, camera__enabled=False)
+    solver threw robots over at once). The joint offsets' zero is the default pose (the task's mirrored space
+    holds the reference's centre targets instead)."""
+    env = make_env("thin_obstacle_rugged", 16, camera__enabled=False, actions__space="joint")
     fell = torch.zeros(16, dtype=torch.bool)
     for _ in range(5):
         env.step(torch.zeros(16, env.num_actions))

@@ -236,7 +236,7 @@ def test_paper_proprioception_is_yaw_invariant(env):
     from loco_warp.math_utils import quat_rotate
 
     env.restart_all_episodes()
-    actions = torch.rand(4, 12) * 2 - 1
+    actions = torch.rand(4, env.num_actions) * 2 - 1
     for _ in range(3):
         obs = env.step(actions)[0]
     assert obs["proprio"][:, 28:31].abs().sum() > 0, "a step moves the base: the displacement part is not zero"

@@ -13,7 +13,10 @@ LocoTransformer code (vision4leg), the code the paper builds on, lays it out.
 * the reference's depth camera (:func:`reference_camera`): 0.23 m ahead of the trunk, no pitch, 60 x 85.5 deg,
   depth clipped to 0.3-10 m and log-sqrt encoded;
 * proprioception is the paper's 93-D (``EnvCfg.proprio = "paper"``: roll, pitch, their rates, joints, last action,
-  base displacement; no yaw).
+  base displacement; no yaw), normalized by a running mean and std in the policy (:func:`make_train_cfg`, as the
+  reference normalizes it);
+* the reference's action space (``ActionCfg.space = "mirrored"``): 6 outputs, absolute (hip, thigh, calf) targets
+  of the front legs, copied to the diagonal rear legs.
 
 The 52 obstacle slots of every world are ``ObstacleCfg`` slots: slots ``0 .. 49`` are the boxes, the last two the
 fences (+y, then -y). The task's event :func:`corridor_layout` takes the place of the library's ``obstacles`` event
@@ -30,8 +33,9 @@ import weakref
 import torch
 
 from loco_warp import mdp
-from loco_warp.config import CameraCfg, EnvCfg, EventTerm, ObstacleCfg, RewardTerm, TerminationTerm
+from loco_warp.config import ActionCfg, CameraCfg, EnvCfg, EventTerm, ObstacleCfg, RewardTerm, TerminationTerm
 from loco_warp.sim import PARK_Z
+from loco_warp.train_cfg import TrainCfg
 
 NUM_BOXES = 50
 """Box slots per world (the reference's 50 boxes)."""
@@ -257,7 +261,8 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
     """The paper's Thin Obstacle (module docstring): flat ground, 50 boxes (0.46 x 0.46 x 1.4 m) >= 1 m apart in x
     in [2.5, 28.5] m, y in [-3, 3] m, between two fences at y = +-3.1 m; full density in training and play (the
     reference trains at full density); 40 ms control; the reference's fall; no stuck ending; the reference's
-    camera; the paper's 93-D proprioception. ``play`` changes nothing: training already runs the evaluated course."""
+    camera; the paper's 93-D proprioception; the reference's mirrored action space. ``play`` changes nothing:
+    training already runs the evaluated course."""
     cfg = EnvCfg(
         task="thin_obstacle",
         obstacles=ObstacleCfg(
@@ -276,6 +281,9 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
                                                "pool_size": None, "pool_refresh": 24})},
         proprio="paper",
         camera=reference_camera(),
+        # the reference's 6 outputs, the setting of the run that walked 20 m
+        # (docs/learning.md#does-the-16-token-run-reach-20-m)
+        actions=ActionCfg(space="mirrored"),
         spawn_xy_range=SPAWN_XY_RANGE,
         # A shaping term beyond the paper's reward, off (weight 0) and logged: a robot pressed against a box for
         # the rest of its episode is what the learnable reward trains here
@@ -289,4 +297,13 @@ def make_env_cfg(play: bool = False) -> EnvCfg:
             min_base_height=FALL_HEIGHT, max_tilt=FALL_TILT, trunk_contact_force=None)),
         "stuck": None,
     }
+    return cfg
+
+
+def make_train_cfg() -> TrainCfg:
+    """The library's training defaults with the proprioception normalized by a running mean and std
+    (``train.model.proprio_normalization``), as the reference code does: the recipe of the one run that walked 20 m
+    here (docs/learning.md#does-the-16-token-run-reach-20-m)."""
+    cfg = TrainCfg()
+    cfg.model.proprio_normalization = True
     return cfg
