@@ -43,7 +43,7 @@ def rollout(task: str):
     """Run the seeded rollout of ``task``; ``(arrays saved for it (see the module docstring), the env)``."""
     sys.path.insert(0, ROOT)
     import robots
-    from loco_warp.config import CameraCfg
+    from loco_warp.config import ActionCfg, CameraCfg
     from loco_warp.env import LocoEnv
     from loco_warp.registry import get_task
 
@@ -51,6 +51,7 @@ def rollout(task: str):
     cfg.num_envs, cfg.device, cfg.seed = NUM_ENVS, "cpu", SEED
     cfg.camera = CameraCfg()  # the camera both tasks had when the reference was written (thin_obstacle's is now the
     # reference code's; the terms' contract, not the camera, is what the recording pins)
+    cfg.actions = ActionCfg()  # likewise the joint offsets (thin_obstacle's default is now the mirrored space)
     if "obstacles" in cfg.events and "pool_size" in cfg.events["obstacles"].params:
         cfg.events["obstacles"].params["pool_size"] = 0  # boxes thrown at every reset, as when it was written
     env = LocoEnv(cfg, robots.get_robot(cfg.robot))
