@@ -38,6 +38,15 @@ Torch ops of the env step (docs/benchmarking.md#where-does-the-collection-go), o
 counts the top-level torch ops of one env step without and one with a reset, by env method and reset event, and
 the host-to-device copies among them (loco_warp/op_count.py): at a thousand envs on a GPU most of them are
 launch-bound kernels.
+
+Where a training iteration's time goes (docs/benchmarking.md#where-does-a-training-iterations-time-go):
+
+    python scripts/benchmark.py --task thin_obstacle --num_envs 1024 --time_parts [--profile] [--json parts.json]
+
+trains one warm-up iteration and ``--iterations`` plain ones (their phases timed), then ``--iterations`` more with
+the device synchronised around every part (env terms, reset events, physics, render, notifications, the policy's
+act, storage, logger, returns, the update's forward passes and optimizer step), and prints each part's own seconds
+per iteration (loco_warp/part_timing.py); ``--profile`` adds torch's profiler table of one more iteration.
 """
 
 from __future__ import annotations
@@ -55,6 +64,9 @@ def main() -> None:
     p.add_argument("--iterations", type=positive_int, default=None, help="timed PPO iterations (default 2 GPU, 1 CPU)")
     p.add_argument("--skip_ppo", action="store_true", help="skip the PPO-iteration measurement")
     p.add_argument("--profile", action="store_true", help="print the top kernels of one env step + policy")
+    p.add_argument("--time_parts", action="store_true",
+                   help="time every part of a training iteration (env terms, physics, render, resets, act, update), "
+                        "the device synchronised around each")
     p.add_argument("--count_ops", action="store_true",
                    help="count the torch ops of one env step without and with a reset, by part (no timing)")
     p.add_argument("--ranks", default=None, metavar="K,K,...",
@@ -67,7 +79,8 @@ def main() -> None:
                         f"{', '.join(LEVERS)}); the first is the baseline of the speed-ups")
     p.add_argument("--lever", action="append", default=[], metavar="NAME=PATH=VALUE;PATH=VALUE",
                    help="an ad-hoc lever for --compare, e.g. 'chunk32=train.model.scan.chunk=32' (repeatable)")
-    p.add_argument("--json", default=None, metavar="PATH", help="with --compare: also write the figures as JSON")
+    p.add_argument("--json", default=None, metavar="PATH",
+                   help="with --compare or --time_parts: also write the figures as JSON")
     run(p.parse_args())
 
 

@@ -71,6 +71,9 @@ def run(args) -> None:
     if args.count_ops:
         count_ops(env_cfg, train_cfg)
         return
+    if args.time_parts:
+        time_parts(env_cfg, train_cfg, args)
+        return
     if args.ppo_only:
         try:
             ppo_only(env_cfg, train_cfg, args, ranks)
@@ -179,6 +182,45 @@ def count_ops(env_cfg, train_cfg) -> None:
     print(f"{'host-to-device copies':<28} {rollout['host_copies']:>9}")
     print(json.dumps({"task": env_cfg.task, "num_envs": env.num_envs, "device": env.device, "op_counts": counts,
                       "policy": train_cfg.policy, "rollout_op_counts": rollout}))
+
+
+def time_parts(env_cfg, train_cfg, args) -> None:
+    """``--time_parts``: where a training iteration's time goes, every part synchronised
+    (loco_warp/part_timing.py), with a log folder as train.py has one; with ``--profile`` also torch's profiler
+    over one plain iteration (the top kernels by device time on a GPU, by host time on the CPU)."""
+    import contextlib
+    import io
+    import tempfile
+
+    from ..part_timing import format_parts
+    from ..part_timing import time_parts as run_parts
+
+    env = make_env(env_cfg)
+    dev = env.device
+    name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"
+    with tempfile.TemporaryDirectory() as log_dir:
+        with contextlib.redirect_stdout(io.StringIO()):
+            runner, _ = make_runner(env, train_cfg, log_dir=log_dir)
+        print(f"timing the parts of {args.iterations} PPO iteration(s) after 1 warm-up...", flush=True)
+        with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl's per-iteration console log
+            result = run_parts(runner, iterations=args.iterations)
+        if args.profile:
+            from torch.profiler import ProfilerActivity, profile
+
+            acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.startswith("cuda") else [])
+            with profile(activities=acts) as prof, contextlib.redirect_stdout(io.StringIO()):
+                runner.learn(1)
+                _sync(dev)
+            key = "self_cuda_time_total" if dev.startswith("cuda") else "self_cpu_time_total"
+            print(prof.key_averages().table(sort_by=key, row_limit=30, max_name_column_width=70))
+    print(f"\n{env_cfg.task} | {env.num_envs} envs | {name} | policy {train_cfg.policy} | "
+          f"{args.iterations} iteration(s), every part synchronised")
+    print(format_parts(result))
+    result.update(task=env_cfg.task, num_envs=env.num_envs, device=name, policy=train_cfg.policy)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    print(json.dumps(result))
 
 
 def ppo_only(env_cfg, train_cfg, args, ranks) -> None:
