@@ -34,6 +34,16 @@ def _learned_std(dist) -> float | None:
     return None
 
 
+def _fused(optimizer: torch.optim.Optimizer) -> torch.optim.Optimizer:
+    """``optimizer`` (fresh: no state yet) rebuilt with ``fused=True``, same parameter groups and settings; a clear
+    error for an optimizer class without a fused implementation."""
+    cls = type(optimizer)
+    if "fused" not in optimizer.defaults:
+        raise ValueError(f"train.ppo.fused_optimizer: {cls.__name__} has no fused implementation (Adam and AdamW do)")
+    groups = [{k: v for k, v in g.items() if k not in ("fused", "foreach")} for g in optimizer.param_groups]
+    return cls(groups, fused=True)
+
+
 class LocoPPO(PPO):
     """rsl-rl PPO whose learning rate stays in ``[min_learning_rate, max_learning_rate]``, with packed recurrent
     mini-batches and an action-noise ceiling.
@@ -47,6 +57,7 @@ class LocoPPO(PPO):
       :meth:`construct_algorithm` builds the storage), not rsl-rl's padded trajectory pieces.
     * ``noise_std_final`` / ``noise_std_iterations``: :meth:`anneal_noise` (docs/design.md#action-noise-ceiling).
     * ``noise_std_restart``: :meth:`restart_noise`, called by the runner when it resumes a run.
+    * ``fused_optimizer``: the optimizer rsl-rl built, rebuilt with ``fused=True`` (one kernel per step).
     * ``cuda_graph_act``: :meth:`act` replays the act step from one CUDA graph
       (:class:`~loco_warp.act_graph.ActGraph`; True: eagerly through the same buffers on the CPU; None: on a CUDA
       device only); with ``torch.compile`` refused (True) or dropped (None) by :meth:`compile`.
@@ -54,7 +65,8 @@ class LocoPPO(PPO):
 
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
                  packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
-                 noise_std_restart: float = 0.0, cuda_graph_act: bool | None = None, **kwargs) -> None:
+                 noise_std_restart: float = 0.0, cuda_graph_act: bool | None = None, fused_optimizer: bool = False,
+                 **kwargs) -> None:
         want = self.storage_class(actor, packed_trajectories)
         if isinstance(storage, PackedRolloutStorage) != (want is PackedRolloutStorage):
             raise TypeError(f"{type(self).__name__}(packed_trajectories={packed_trajectories}) needs a "
@@ -67,6 +79,8 @@ class LocoPPO(PPO):
         self.noise_std_restart = float(noise_std_restart)
         self._noise_std_init = _learned_std(getattr(actor, "distribution", None))
         super().__init__(actor, critic, storage, **kwargs)
+        if fused_optimizer:
+            self.optimizer = _fused(self.optimizer)
         self.optimizer.register_step_pre_hook(lambda optimizer, args, kwargs: self.bound_learning_rate())
         self.bound_learning_rate()
         self.cuda_graph_act_auto = cuda_graph_act is None

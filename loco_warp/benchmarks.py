@@ -34,6 +34,10 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "split4": ("train.model.scan.experimental.state_split=4",),
     "sim_eager": ("env.sim.use_graph=False",),
     "tok64": ("train.model.num_tokens=64",),
+    "cudnn_bench": ("train.cudnn_benchmark=True",),
+    "nhwc": ("train.model.channels_last=True",),
+    "fused_adam": ("train.ppo.fused_optimizer=True",),
+    "update_fast": ("train.cudnn_benchmark=True", "train.model.channels_last=True", "train.ppo.fused_optimizer=True"),
 }
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
 (:class:`BenchCfg`)) on top of the task's configs and the command line's ``--set``. ``default``: none;
@@ -43,13 +47,16 @@ eager act step in the rollout instead of its CUDA graph (the reverse lever on CU
 through the graph's buffers on any device (on the CPU the same step runs eagerly through them, with nothing to
 gain); ``sim_eager``: the physics substeps launched eagerly
 instead of replayed as a captured graph (the reverse lever); ``tok64``: 64 depth tokens a control step, the
-default before 16 (the reverse lever)."""
+default before 16 (the reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN;
+``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step; ``update_fast``:
+those three together."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",
     "train.model.scan.experimental.reduce": "a reduction of the fused CUDA scan's backward",
     "train.model.scan.experimental.state_split": "a setting of the fused CUDA scan's backward",
     "train.model.scan.experimental.max_registers": "a register cap of the fused CUDA scan's backward",
+    "train.cudnn_benchmark": "cuDNN's algorithm timing",
 }
 """Override paths that change nothing on the CPU (the fused scan runs only on CUDA) -> what they set."""
 
@@ -201,13 +208,16 @@ class Trial:
 
 def _set_process_options(trial: Trial, device: str) -> None:
     """Process-wide settings of ``trial``'s lever, set again before each of its iterations: the scan kernels'
-    fast math is one Warp module option for the whole process (reloaded here, outside the timed region)."""
+    fast math is one Warp module option for the whole process (reloaded here, outside the timed region), and so is
+    cuDNN's algorithm timing (``torch.backends.cudnn.benchmark``; its timings are kept per shape)."""
     if not device.startswith("cuda"):
         return
+    import torch
     import warp as wp
 
     from .models import scan
 
+    torch.backends.cudnn.benchmark = bool(trial.train_cfg.cudnn_benchmark)
     enabled = trial.train_cfg.model.scan.experimental.fast_math
     if wp.get_module_options(scan.__name__).get("fast_math", False) != enabled:
         scan.set_fast_math(enabled)

@@ -114,6 +114,7 @@ def make_runner(env, train_cfg, log_dir: str | None, run_name: str = "", keep_ch
     import torch
 
     configure_torch()
+    torch.backends.cudnn.benchmark = bool(train_cfg.cudnn_benchmark)  # one setting for the process
     from .train_cfg import to_rsl_rl
 
     frac = train_cfg.torch_memory_fraction

@@ -82,6 +82,10 @@ class ModelCfg:
     (docs/learning.md#does-the-references-camera-free-it)."""
     activation: str = "elu"
     """MLP activation, "elu" or "relu": ReLU heads can die and leave a constant action (docs/design.md#elu-mlps)."""
+    channels_last: bool | None = None
+    """Run the depth CNN on channels-last (NHWC) images. None: on the CPU only (oneDNN is faster so,
+    docs/design.md#cpu-only-choices); True also on CUDA (cuDNN's tensor-core convolutions prefer NHWC;
+    docs/benchmarking.md#the-update-levers-at-16-tokens); False: never. The same convolutions, to rounding."""
     checkpoint_layers: bool = False
     """Recompute each Mamba layer in the backward instead of keeping its activations: less GPU memory, more
     time; ignored on the CPU."""
@@ -99,7 +103,7 @@ class ModelCfg:
 MODEL_ARGS: dict[str, str] = {
     **{name: name for name in ("d_model", "num_tokens", "proprio_hidden", "head_hidden", "num_layers", "d_state",
                                "d_conv", "expand", "num_heads", "activation", "checkpoint_layers",
-                               "proprio_normalization")},
+                               "proprio_normalization", "channels_last")},
     "scan_impl": "scan.impl", "scan_block": "scan.block", "scan_chunk": "scan.chunk",
     "scan_fast_math": "scan.experimental.fast_math", "scan_reduce": "scan.experimental.reduce",
     "scan_state_split": "scan.experimental.state_split", "scan_max_registers": "scan.experimental.max_registers",
@@ -208,6 +212,10 @@ class PPOCfg:
     """When a run resumes from a checkpoint: set the learned std to this value and let the ceiling fall from it to
     ``noise_std_final`` again over ``noise_std_iterations`` updates (a new exploration phase). 0 = off: the resumed
     run keeps the checkpoint's std and the ceiling's schedule goes on where it was."""
+    fused_optimizer: bool = False
+    """Adam's fused implementation (``torch.optim.Adam(fused=True)``: one kernel for the whole parameter update,
+    instead of rsl-rl's default multi-tensor one): the same update to rounding, fewer launches per mini-batch
+    (docs/benchmarking.md#the-update-levers-at-16-tokens)."""
     cuda_graph_act: bool | None = None
     """Replay the rollout's act step (actor forward and sampling, critic value, log-prob, distribution parameters,
     the recurrent state carried on) from one CUDA graph captured at the first step, instead of launching its
@@ -253,6 +261,11 @@ class TrainCfg:
     neptune_project: str = "loco_warp"
     """Neptune project (under NEPTUNE_USERNAME) of the runs logged with ``logger="neptune"``
     (``--log_project_name``)."""
+    cudnn_benchmark: bool = False
+    """Let cuDNN time its convolution algorithms at the first call of each input shape and keep the fastest
+    (``torch.backends.cudnn.benchmark``, one setting for the whole process): the depth CNN's shapes are fixed (the
+    rollout's batch, the update's mini-batch), so the timing is paid once
+    (docs/benchmarking.md#the-update-levers-at-16-tokens). The algorithms differ only in rounding."""
     torch_memory_fraction: float = 1.0
     """Share of the GPU's memory PyTorch may keep (``torch.cuda.set_per_process_memory_fraction``), in (0, 1];
     1.0 = no cap. A cap leaves room for the temporaries Warp's captured simulation graphs allocate at every
@@ -317,6 +330,7 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
             "noise_std_iterations": p.noise_std_iterations,
             "noise_std_restart": p.noise_std_restart,
             "cuda_graph_act": p.cuda_graph_act,
+            "fused_optimizer": p.fused_optimizer,
         },
         "actor": actor,
         "critic": critic,

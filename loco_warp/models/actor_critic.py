@@ -52,7 +52,8 @@ class DepthTokenizer(nn.Module):
 
     GRIDS = {256: (16, 16), 64: (8, 8), 32: (8, 4), 16: (4, 4)}
 
-    def __init__(self, in_channels: int, d_model: int, num_tokens: int = 16, image_hw=(64, 64)):
+    def __init__(self, in_channels: int, d_model: int, num_tokens: int = 16, image_hw=(64, 64),
+                 channels_last: bool | None = None):
         super().__init__()
         if num_tokens not in self.GRIDS:
             raise ValueError(f"num_tokens must be one of {sorted(self.GRIDS)}, got {num_tokens}")
@@ -65,9 +66,13 @@ class DepthTokenizer(nn.Module):
         sh, sw = (h // 4) // gh, (w // 4) // gw
         self.patch = nn.Conv2d(64, d_model, kernel_size=(sh, sw), stride=(sh, sw))  # linear map of each patch
         self.num_tokens = num_tokens
+        self.channels_last = channels_last
+        """NHWC images into the CNN: True always, False never, None on the CPU only (oneDNN is faster so,
+        docs/design.md#cpu-only-choices)."""
 
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
-        if depth.device.type == "cpu":  # oneDNN is faster channels-last (docs/design.md#cpu-only-choices)
+        nhwc = self.channels_last if self.channels_last is not None else depth.device.type == "cpu"
+        if nhwc:
             depth = depth.contiguous(memory_format=torch.channels_last)
         x = self.patch(self.stem(depth))  # [B, d, gh, gw]
         return x.flatten(2).transpose(1, 2)  # [B, T_v, d]
@@ -117,6 +122,7 @@ class TokenModel(nn.Module):
         mixed_precision: bool = False,
         activation: str = "elu",
         proprio_normalization: bool = False,
+        channels_last: bool | None = None,
         distribution_cfg: dict | None = None,
     ) -> None:
         super().__init__()
@@ -145,7 +151,7 @@ class TokenModel(nn.Module):
         if self.depth_key is not None:
             c, h, w = obs[self.depth_key].shape[1:]
             self.depth_shape = (c, h, w)
-            self.depth_enc = DepthTokenizer(c, d, num_tokens, (h, w))
+            self.depth_enc = DepthTokenizer(c, d, num_tokens, (h, w), channels_last=channels_last)
         n_vis = num_tokens if self.depth_key is not None else 0
         n_prop = 1 if self.proprio_key is not None else 0
         self.n_prop, self.n_vis = n_prop, n_vis
