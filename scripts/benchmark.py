@@ -39,6 +39,14 @@ counts the top-level torch ops of one env step without and one with a reset, by 
 the host-to-device copies among them (loco_warp/op_count.py): at a thousand envs on a GPU most of them are
 launch-bound kernels.
 
+Several runs on one device (docs/benchmarking.md#several-runs-on-one-gpu):
+
+    python scripts/benchmark.py --task thin_obstacle --num_envs 1024 --concurrent 1,2,4
+
+starts K ``--ppo_only`` processes side by side on the device for each K (seeds --seed .. --seed + K - 1, from 0
+by default), their timed iterations starting together after every warm-up, and prints each one's seconds per
+iteration and the env-steps/s of all together against one alone.
+
 Where a training iteration's time goes (docs/benchmarking.md#where-does-a-training-iterations-time-go):
 
     python scripts/benchmark.py --task thin_obstacle --num_envs 1024 --time_parts [--profile] [--json parts.json]
@@ -72,6 +80,9 @@ def main() -> None:
     p.add_argument("--ranks", default=None, metavar="K,K,...",
                    help="scaling over processes: time the PPO iteration with 1 process and under torchrun with K "
                         "(one per GPU) for each K, e.g. 1,2,4")
+    p.add_argument("--concurrent", default=None, metavar="K,K,...",
+                   help="several runs on one device: K --ppo_only processes side by side for each K, e.g. 1,2,4, "
+                        "and their env-steps/s in all")
     p.add_argument("--ppo_only", action="store_true", help="time only the PPO iteration (what --ranks runs)")
     p.add_argument("--distributed", action="store_true", help="one rank of a torchrun benchmark (set by --ranks)")
     p.add_argument("--compare", default=None, metavar="NAME,NAME,...",
@@ -80,7 +91,7 @@ def main() -> None:
     p.add_argument("--lever", action="append", default=[], metavar="NAME=PATH=VALUE;PATH=VALUE",
                    help="an ad-hoc lever for --compare, e.g. 'chunk32=train.model.scan.chunk=32' (repeatable)")
     p.add_argument("--json", default=None, metavar="PATH",
-                   help="with --compare or --time_parts: also write the figures as JSON")
+                   help="with --compare, --time_parts or --concurrent: also write the figures as JSON")
     run(p.parse_args())
 
 

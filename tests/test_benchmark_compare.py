@@ -76,3 +76,22 @@ def test_compare_times_every_lever_on_cpu(tmp_path):
     assert table[0].startswith("| lever | iteration [s]") and [ln.split(" | ")[0] for ln in table[1:]] == \
         ["| default", "| one_epoch"]
     assert "skipped: fast_math (needs CUDA" in r.stdout
+
+
+def test_concurrent_runs_time_one_and_two_processes_side_by_side(tmp_path):
+    out = tmp_path / "concurrent.json"
+    r = run_script("benchmark.py", "--task", "thin_walls", "--device", "cpu", "--num_envs", "4", "--iterations", "1",
+                   "--policy", "proprio_mlp", "--set", "env.camera.enabled=False", "train.num_steps_per_env=4",
+                   "--concurrent", "2,1", "--json", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads(out.read_text())["concurrent"]
+    assert [row["processes"] for row in rows] == [1, 2]  # sorted, one process first: the baseline
+    assert len(rows[1]["iteration_s_each"]) == 2 and all(t > 0 for t in rows[1]["iteration_s_each"])
+    assert rows[0]["vs_one"] == 1.0 and rows[1]["env_steps_per_s"] > 0
+    assert "vs one alone" in r.stdout
+
+
+@pytest.mark.parametrize("value, needle", [("0", "counts must be >= 1"), ("one,two", "comma-separated")])
+def test_bad_concurrent_counts_are_one_line_errors(value, needle):
+    r = run_script("benchmark.py", "--device", "cpu", "--concurrent", value)
+    assert_one_line_error(r, needle)

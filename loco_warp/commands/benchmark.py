@@ -50,6 +50,9 @@ def run(args) -> None:
     if args.ranks is not None:
         scaling(args)
         return
+    if args.concurrent is not None:
+        concurrent(args)
+        return
     if args.compare is not None or args.lever:
         compare(args)
         return
@@ -233,6 +236,7 @@ def ppo_only(env_cfg, train_cfg, args, ranks) -> None:
     world = 1 if ranks is None else ranks.world_size
     runner.learn(1)  # warm-up: graph capture, allocator, first collectives
     _sync(dev)
+    _wait_for_peers(os.environ.get(BARRIER_ENV))
     t0 = time.perf_counter()
     runner.learn(args.iterations)
     _sync(dev)
@@ -271,6 +275,76 @@ def compare(args) -> None:
     if result["failed"] or not result["levers"]:
         raise TrainingError(f"lever(s) {', '.join(result['failed']) or 'none'} failed"
                             + ("" if result["levers"] else "; nothing was timed"))
+
+
+BARRIER_ENV = "LOCO_BENCH_BARRIER"
+"""``DIR:K``: a ``--ppo_only`` process started by ``--concurrent`` waits after its warm-up until K processes have
+written their mark into DIR, so the K timed spans start together."""
+
+
+def _wait_for_peers(barrier: str | None, timeout_s: float = 900.0) -> None:
+    if not barrier:
+        return
+    folder, k = barrier.rsplit(":", 1)
+    open(os.path.join(folder, f"ready.{os.getpid()}"), "w").close()
+    t0 = time.perf_counter()
+    while len([f for f in os.listdir(folder) if f.startswith("ready.")]) < int(k):
+        if time.perf_counter() - t0 > timeout_s:
+            raise TrainingError(f"--concurrent: the other processes were not ready after {timeout_s:.0f} s")
+        time.sleep(0.05)
+
+
+def concurrent(args) -> None:
+    """``--concurrent``: K ``--ppo_only`` processes on one device at once, for each K; env-steps/s in all."""
+    import subprocess
+    import tempfile
+
+    try:
+        counts = sorted({int(k) for k in args.concurrent.split(",")})
+    except ValueError:
+        raise UserError(f"--concurrent expects comma-separated process counts, e.g. 1,2,4, got "
+                        f"'{args.concurrent}'") from None
+    if not counts or counts[0] < 1:
+        raise UserError(f"--concurrent counts must be >= 1, got '{args.concurrent}'")
+    if args.ranks is not None or args.distributed or args.compare is not None:
+        raise UserError("--concurrent runs whole trainings side by side; drop --ranks / --distributed / --compare")
+    script = os.path.abspath(sys.argv[0])
+    common = [sys.executable, script, "--task", args.task, "--policy", args.policy, "--ppo_only"]
+    for flag, value in (("--num_envs", args.num_envs), ("--device", args.device), ("--iterations", args.iterations)):
+        if value is not None:
+            common += [flag, str(value)]
+    for a in args.set or []:
+        common += ["--set", a]
+    seed = args.seed if args.seed is not None else 0
+    rows = []
+    for k in counts:
+        print(f"timing {k} process(es) side by side...", flush=True)
+        with tempfile.TemporaryDirectory() as folder:
+            env = {**os.environ, BARRIER_ENV: f"{folder}:{k}"}
+            procs = [subprocess.Popen([*common, "--seed", str(seed + i)], stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True, env=env) for i in range(k)]
+            outs = [p.communicate() for p in procs]
+        results = []
+        for p, (out, err) in zip(procs, outs, strict=True):
+            lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+            if p.returncode != 0 or not lines:
+                raise UserError(f"a {k}-process benchmark failed (exit {p.returncode}): {_root_cause(err)}")
+            results.append(json.loads(lines[-1]))
+        rows.append({"processes": k, "device": results[0]["device"], "num_envs": results[0]["num_envs_per_rank"],
+                     "iteration_s_each": [r["iteration_s"] for r in results],
+                     "env_steps_per_s": round(sum(r["env_steps_per_s"] for r in results), 1)})
+    base = rows[0]["env_steps_per_s"] / rows[0]["processes"]
+    print(f"\n{args.task} | {rows[0]['num_envs']} envs per process | {rows[0]['device']} | policy {args.policy} | "
+          f"the processes share one device")
+    print(f"{'processes':>9} {'s / iteration, each':>28} {'env-steps/s in all':>19} {'vs one alone':>13}")
+    for r in rows:
+        r["vs_one"] = round(r["env_steps_per_s"] / base, 3)
+        each = ", ".join(f"{t:.2f}" for t in r["iteration_s_each"])
+        print(f"{r['processes']:>9} {each:>28} {r['env_steps_per_s']:>19,.0f} {r['vs_one']:>12.2f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"task": args.task, "policy": args.policy, "concurrent": rows}, f, indent=2)
+    print(json.dumps({"concurrent": rows}))
 
 
 def _root_cause(stderr: str) -> str:
