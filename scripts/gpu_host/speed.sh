@@ -4,7 +4,8 @@
 # optionally several runs on the card at once. Each step has its own time limit, so the command ends in time.
 # usage: bash scripts/gpu_host/speed.sh [TASK] [ENVS] [LEVERS] [CONCURRENT]   (run from the repository root)
 #   defaults: thin_obstacle 1024 default,eager_act,amp,cudnn_bench,nhwc,fused_adam,update_fast,shuffle,fast_math ""
-# Output: $OUT/speed/{graphcheck,parts,levers,concurrent}.txt and the JSONs beside them.
+# MPS=1 also times the concurrent runs under CUDA MPS (where the host has nvidia-cuda-mps-control).
+# Output: $OUT/speed/{graphcheck,parts,levers,concurrent,concurrent_mps}.txt and the JSONs beside them.
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 task=${1:-thin_obstacle}; envs=${2:-1024}
@@ -24,4 +25,17 @@ if [ -n "$conc" ]; then
   timeout 300 python scripts/benchmark.py --task "$task" --num_envs "$envs" --iterations 4 --concurrent "$conc" \
     --json "$out/concurrent.json" > "$out/concurrent.txt" 2>&1
   grep -v "^{" "$out/concurrent.txt" | tail -6
+  # The same under CUDA MPS (one GPU context for all processes: their kernels may run at once instead of taking
+  # turns), where the host has the daemon.
+  if [ "${MPS:-0}" = 1 ] && command -v nvidia-cuda-mps-control > /dev/null; then
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+    mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+    nvidia-cuda-mps-control -d && echo "MPS daemon started"
+    timeout 300 python scripts/benchmark.py --task "$task" --num_envs "$envs" --iterations 4 --concurrent "$conc" \
+      --json "$out/concurrent_mps.json" > "$out/concurrent_mps.txt" 2>&1
+    grep -v "^{" "$out/concurrent_mps.txt" | tail -6
+    echo quit | nvidia-cuda-mps-control
+  elif [ "${MPS:-0}" = 1 ]; then
+    echo "MPS=1: no nvidia-cuda-mps-control on this host"
+  fi
 fi
