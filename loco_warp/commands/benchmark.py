@@ -190,7 +190,7 @@ def count_ops(env_cfg, train_cfg) -> None:
 def time_parts(env_cfg, train_cfg, args) -> None:
     """``--time_parts``: where a training iteration's time goes, every part synchronised
     (loco_warp/part_timing.py), with a log folder as train.py has one; with ``--profile`` also torch's profiler
-    over one plain iteration (the top kernels by device time on a GPU, by host time on the CPU)."""
+    over one plain iteration (the top kernels by GPU time on a GPU, by host time on the CPU)."""
     import contextlib
     import io
     import tempfile
