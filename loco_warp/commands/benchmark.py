@@ -308,13 +308,7 @@ def concurrent(args) -> None:
         raise UserError(f"--concurrent counts must be >= 1, got '{args.concurrent}'")
     if args.ranks is not None or args.distributed or args.compare is not None:
         raise UserError("--concurrent runs whole trainings side by side; drop --ranks / --distributed / --compare")
-    script = os.path.abspath(sys.argv[0])
-    common = [sys.executable, script, "--task", args.task, "--policy", args.policy, "--ppo_only"]
-    for flag, value in (("--num_envs", args.num_envs), ("--device", args.device), ("--iterations", args.iterations)):
-        if value is not None:
-            common += [flag, str(value)]
-    for a in args.set or []:
-        common += ["--set", a]
+    common = [sys.executable, os.path.abspath(sys.argv[0]), *_ppo_only_args(args, with_seed=False)]
     seed = args.seed if args.seed is not None else 0
     rows = []
     for k in counts:
@@ -347,6 +341,20 @@ def concurrent(args) -> None:
     print(json.dumps({"concurrent": rows}))
 
 
+def _ppo_only_args(args, with_seed: bool) -> list[str]:
+    """The flags of a ``--ppo_only`` child process that times what ``args`` asks for (``--seed`` only if asked)."""
+    out = ["--task", args.task, "--policy", args.policy, "--ppo_only"]
+    flags = [("--num_envs", args.num_envs), ("--device", args.device), ("--iterations", args.iterations)]
+    if with_seed:
+        flags.append(("--seed", args.seed))
+    for flag, value in flags:
+        if value is not None:
+            out += [flag, str(value)]
+    for a in args.set or []:
+        out += ["--set", a]
+    return out
+
+
 def _root_cause(stderr: str) -> str:
     """The line of a failed run's stderr that says why: for torchrun, the ranks' last words before its own failure
     report (a ``=====`` box naming signals and pids), else the last non-empty line."""
@@ -373,13 +381,7 @@ def scaling(args) -> None:
             raise UserError(f"--ranks {args.ranks} needs {counts[-1]} GPUs, this host shows {have}")
     counts = sorted({1, *counts})
     script = os.path.abspath(sys.argv[0])  # scripts/benchmark.py, re-run per process count
-    common = ["--task", args.task, "--policy", args.policy, "--ppo_only"]
-    for flag, value in (("--num_envs", args.num_envs), ("--seed", args.seed), ("--device", args.device),
-                        ("--iterations", args.iterations)):
-        if value is not None:
-            common += [flag, str(value)]
-    for a in args.set or []:
-        common += ["--set", a]
+    common = _ppo_only_args(args, with_seed=True)
     env = {k: v for k, v in os.environ.items() if k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK")}
     results = []
     for k in counts:
