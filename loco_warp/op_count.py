@@ -36,16 +36,17 @@ def _ranged(f, label: str):
 
 
 @contextlib.contextmanager
-def _labelled(env):
-    """Wrap the :data:`PARTS` of ``env`` and its reset events in profiler ranges ``PART::<label>``; undone after."""
+def labelled_parts(env, wrap=_ranged):
+    """Wrap the :data:`PARTS` of ``env`` and its reset events with ``wrap(f, label)`` (default: profiler ranges
+    ``PART::<label>``; the reset events' labels are ``event:<function>``); undone after."""
     saved = {name: getattr(env, name) for name in PARTS}
     own = {name: env.__dict__[name] for name in PARTS if name in env.__dict__}  # instance attributes (action_map)
     funcs = [(ev, ev.func) for ev in env._reset_events]
     try:
         for name, f in saved.items():
-            setattr(env, name, _ranged(f, name))
+            setattr(env, name, wrap(f, name))
         for ev, f in funcs:
-            ev.func = _ranged(f, f"event:{getattr(f, '__name__', 'event')}")
+            ev.func = wrap(f, f"event:{getattr(f, '__name__', 'event')}")
         yield
     finally:
         for name in saved:
@@ -97,7 +98,7 @@ def step_op_counts(env, warmup: int = 3) -> dict:
         env.step(actions)
 
     out = {}
-    with _labelled(env):
+    with labelled_parts(env):
         for key, fn in (("no_reset", lambda: env.step(actions)), ("reset", reset_step)):
             parts, copies = _count(fn)
             out[key] = {"total": sum(parts.values()), "parts": dict(parts.most_common()), "host_copies": copies}

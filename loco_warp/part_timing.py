@@ -19,7 +19,7 @@ from collections import Counter
 
 import torch
 
-from .op_count import PARTS
+from .op_count import labelled_parts
 
 SIM_PARTS = ("step", "render_depth", "reset_worlds", "_notify")
 """The :class:`~loco_warp.sim.Simulation` methods timed apart (``sim.<name>``)."""
@@ -64,10 +64,6 @@ class PartTimer:
                     self._stack[-1][1] += dt
         return timed
 
-    def reset(self) -> None:
-        self.seconds.clear()
-        self.calls.clear()
-
 
 @contextlib.contextmanager
 def timed_parts(runner, timer: PartTimer):
@@ -85,8 +81,6 @@ def timed_parts(runner, timer: PartTimer):
         return lambda parent: f"update: {name}" if parent and parent.startswith("update") else f"act: {name}"
 
     patch(env, "step", "env.step (own)")
-    for name in PARTS:
-        patch(env, name, name)
     for name in SIM_PARTS:
         patch(env.sim, name, f"sim.{name}")
     patch(alg, "act", "act (own)")
@@ -96,22 +90,17 @@ def timed_parts(runner, timer: PartTimer):
     patch(alg.optimizer, "step", "update: optimizer step")
     patch(runner.logger, "process_env_step", "logger")
     patch(runner.logger, "log", "logger.log")
-    modules = [m for m in {id(alg.actor): alg.actor, id(alg.critic): alg.critic}.values()]
-    for m in modules:
+    for m in {id(alg.actor): alg.actor, id(alg.critic): alg.critic}.values():  # a shared module once
         patch(m, "forward", in_update(f"{type(m).__name__}.forward"))
-    events = [(ev, ev.func) for ev in env._reset_events]
-    for ev, f in events:
-        ev.func = timer.wrap(f, f"event:{getattr(f, '__name__', 'event')}")
     try:
-        yield
+        with labelled_parts(env, timer.wrap):  # the env's methods and reset events, as --count_ops labels them
+            yield
     finally:
         for obj, name, had, old in reversed(undo):
             if had:
                 setattr(obj, name, old)
             else:
                 delattr(obj, name)
-        for ev, f in events:
-            ev.func = f
 
 
 def time_parts(runner, iterations: int = 1, warmup: int = 1) -> dict:
@@ -119,7 +108,8 @@ def time_parts(runner, iterations: int = 1, warmup: int = 1) -> dict:
     :class:`~loco_warp.benchmarks.PhaseClock`), then ``iterations`` with every part synchronised and timed.
     Returns ``{"plain": {"iteration_s", "collection_s", "returns_s", "update_s", "other_s"}, "parts": {label:
     {"s_per_iteration", "calls_per_iteration", "ms_per_call"}}, "parts_sum_s", "reset_steps"}``
-    (``reset_steps``: the share of the timed rollout steps that reset some env)."""
+    (``reset_steps``: the share of the timed rollout steps that reset some env). The runner keeps the phase
+    clock's wrappers afterwards (four device synchronisations per iteration)."""
     from .benchmarks import PhaseClock
 
     env = runner.env
