@@ -33,6 +33,7 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "split2": ("train.model.scan.experimental.state_split=2",),
     "split4": ("train.model.scan.experimental.state_split=4",),
     "sim_eager": ("env.sim.use_graph=False",),
+    "synced_resets": ("env.sync_free_resets=False",),
     "tok64": ("train.model.num_tokens=64",),
     "cudnn_bench": ("train.cudnn_benchmark=True",),
     "nhwc": ("train.model.channels_last=True",),
@@ -40,16 +41,16 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "update_fast": ("train.cudnn_benchmark=True", "train.model.channels_last=True", "train.ppo.fused_optimizer=True"),
 }
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
-(:class:`BenchCfg`)) on top of the task's configs and the command line's ``--set``. ``default``: none;
-``amp``: bf16 autocast of the policy trunk; ``compile``: ``torch.compile`` of actor and critic; ``fast_math``,
-``shuffle``, ``split2``/``split4``: the fused CUDA scan's experimental backward levers; ``eager_act``: rsl-rl's
-eager act step in the rollout instead of its CUDA graph (the reverse lever on CUDA); ``graph_act``: the act step
-through the graph's buffers on any device (on the CPU the same step runs eagerly through them, with nothing to
-gain); ``sim_eager``: the physics substeps launched eagerly
-instead of replayed as a captured graph (the reverse lever); ``tok64``: 64 depth tokens a control step, the
-default before 16 (the reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN;
-``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step; ``update_fast``:
-those three together."""
+(:class:`BenchCfg`)) on top of the task's configs and the command line's ``--set``. ``default``: none; ``amp``: bf16
+autocast of the policy trunk; ``compile``: ``torch.compile`` of actor and critic; ``fast_math``, ``shuffle``,
+``split2``/``split4``: the fused CUDA scan's experimental backward levers; ``eager_act``: rsl-rl's eager act step in
+the rollout instead of its CUDA graph (the reverse lever on CUDA); ``graph_act``: the act step through the graph's
+buffers on any device (on the CPU the same step runs eagerly through them, with nothing to gain); ``sim_eager``: the
+physics substeps launched eagerly instead of replayed as a captured graph (the reverse lever); ``synced_resets``:
+the env step's reset path only after a host sync that asks whether an episode ended (the CPU's way; the reverse
+lever off the CPU); ``tok64``: 64 depth tokens a control step, the default before 16 (the reverse lever);
+``cudnn_bench``: cuDNN's algorithm timing for the depth CNN; ``nhwc``: the depth CNN on channels-last images on CUDA
+too; ``fused_adam``: Adam's fused step; ``update_fast``: those three together."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",

@@ -17,7 +17,8 @@ reward terms. A control step: actions -> physics -> interval events -> state che
 contact bookkeeping (collision counts, stuck tracker) -> termination terms -> reward terms -> reset of the done
 envs -> observations.
 
-Everything in :meth:`step` is batched over envs; the only host synchronisation is one ``any(dones)``.
+Everything in :meth:`step` is batched over envs and, off the CPU, free of host synchronisation: the reset path
+runs at every step, masked (``EnvCfg.sync_free_resets``); on the CPU it runs after one ``any(dones)``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from tensordict import TensorDict
 from . import mdp
 from .actions import ActionMap
 from .config import EnvCfg
+from .episode_log import EPISODES_ENDED
 from .faults import FaultInjector
 from .math_utils import quat_rotate, quat_rotate_inverse, quat_yaw, yaw_quat
 from .observations import ObservationManager, observation_groups
@@ -84,6 +86,9 @@ class LocoEnv(VecEnv):
         """Policy outputs per step (``env.actions.space``); ``self.actions`` holds the ``[N, J]`` joint action."""
         self.max_episode_length = int(cfg.episode_length)
         self.control_dt = cfg.sim.dt * cfg.sim.substeps
+        self.sync_free_resets = (cfg.sync_free_resets if cfg.sync_free_resets is not None
+                                 else torch.device(self.device).type != "cpu")
+        """Whether :meth:`step` runs the reset path at every step (``EnvCfg.sync_free_resets`` resolved)."""
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(cfg.seed)
 
@@ -190,7 +195,7 @@ class LocoEnv(VecEnv):
         dones = terminated | truncated
 
         self.extras = {"time_outs": truncated, "log": {}}
-        if bool(dones.any()):  # the one host sync per step
+        if self.sync_free_resets or bool(dones.any()):  # the host sync of the CPU default (EnvCfg.sync_free_resets)
             self._log_episodes(dones, bad)
             self._reset_envs(dones)
         self._obs = self._compute_observations()
@@ -329,7 +334,8 @@ class LocoEnv(VecEnv):
         ``extras["episodes"]``: their per-env values. The float metrics go through one stacked ``[M, N]`` tensor
         and the termination flags through one ``[T, N]`` one: a handful of kernels instead of a few per metric (this
         runs at almost every rollout step)."""
-        cnt = dones.float().sum().clamp(min=1.0)
+        n_ended = dones.float().sum()
+        cnt = n_ended.clamp(min=1.0)
         # Episode metrics average over episodes that ended normally: a NaN/overflow env's state is garbage.
         d = (dones & ~bad).float()
         cnt_valid = d.sum().clamp(min=1.0)
@@ -355,6 +361,7 @@ class LocoEnv(VecEnv):
         for name in ("fall", "stuck", *self.term_dones):
             log[f"term_{name}"] = share_of[name]
         log["nan_resets"] = bad.float().sum()
+        log[EPISODES_ENDED] = n_ended  # 0 at a step that ended none: the runner's logger drops such steps
         log["solver_iteration_limit"] = mean_of["solver_iteration_limit"]
         log["obstacle_density"] = torch.tensor(self.obstacle_density)
         # Per-env values at this step, ``[N]`` each; entries where ``done`` is set end an episode (play.py

@@ -29,6 +29,7 @@ from .checkpoints import (
     restore_curriculum,
 )
 from .distributed import check_ranks_in_sync, init_process_group, rank_merging_logger_class, ranks_from_env
+from .episode_log import drop_idle_steps
 from .errors import TrainingError, UserError
 from .rollout_stats import BLIND_SPREAD, action_spread, padding_waste
 from .stops import StopAfterIteration, TrainingInterrupted, is_out_of_memory
@@ -54,6 +55,7 @@ class LocoRunner(OnPolicyRunner):
                 device=self.device)
             self.iteration_callbacks.append(check_ranks_in_sync)
         self._guard_writer_start()
+        self._log_episode_steps_only()
         self.iteration_callbacks.append(LocoRunner._check_policy_finite)
         self.iteration_callbacks.append(LocoRunner._log_rollout_health)
         self.iteration_callbacks.append(LocoRunner._stop_if_interrupted)
@@ -98,6 +100,18 @@ class LocoRunner(OnPolicyRunner):
                 raise UserError(f"the {name} log writer did not start: {type(e).__name__}: {e}") from None
 
         self.logger.init_logging_writer = init_logging_writer
+
+    def _log_episode_steps_only(self) -> None:
+        """Before each iteration's log the logger drops the env's per-step logs of the steps that ended no episode
+        (:func:`~loco_warp.episode_log.drop_idle_steps`): its episode means average the steps that ended one, on
+        the CPU and on a GPU alike."""
+        log = self.logger.log
+
+        def log_ended_steps(*args, **kwargs):
+            drop_idle_steps(self.logger.ep_extras)
+            return log(*args, **kwargs)
+
+        self.logger.log = log_ended_steps
 
     # --- checkpoints -------------------------------------------------------------------------------
     def save(self, path: str, infos: dict | None = None) -> None:

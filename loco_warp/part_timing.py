@@ -131,7 +131,7 @@ def time_parts(runner, iterations: int = 1, warmup: int = 1) -> dict:
         reset_envs = env._reset_envs
 
         def counted(mask):
-            resets["steps"] += 1
+            resets["steps"] += bool(mask.any())  # a sync, among the timer's: a sync-free step calls it at every step
             return reset_envs(mask)
 
         env._reset_envs = counted  # inside the timed wrap: counts the steps that reset some env
