@@ -68,9 +68,15 @@ def plot_curves(groups: dict[str, list[dict]], axis: str, path: str) -> None:
         ax.set_title(title)
         ax.set_xlabel({"env_steps": "env-steps", "iterations": "PPO iterations"}.get(axis, f"wall-clock [{unit}]"))
         ax.grid(alpha=0.3)
-        if ax.get_lines():
-            ax.legend(fontsize=7)
-        else:
+        if not ax.get_lines():
             ax.text(0.5, 0.5, f"no '{tag}' logged", ha="center", va="center", transform=ax.transAxes)
+    # One legend for the four panels, below them: per-panel legends of long run names squeeze the panels.
+    handles = {}
+    for ax in axes.flat:
+        for line in ax.get_lines():
+            handles.setdefault(line.get_label(), line)
+    if handles:
+        fig.legend(list(handles.values()), list(handles), loc="outside lower center", fontsize=8,
+                   ncols=1 if max(map(len, handles)) > 60 else 2)
     fig.savefig(path, dpi=110)
     plt.close(fig)
