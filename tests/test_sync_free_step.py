@@ -40,8 +40,10 @@ def _state(env) -> dict[str, torch.Tensor]:
     return out
 
 
-def test_the_reset_path_with_no_env_done_changes_nothing(sync_free_env):
-    env = sync_free_env
+@pytest.mark.parametrize("task", ["thin_obstacle", "thin_obstacle_rugged", "dynamic_obstacle", "thin_walls", "rugged"])
+def test_the_reset_path_with_no_env_done_changes_nothing(task, sync_free_env):
+    """Every registered task's reset path (its curricula and reset events included) with an empty mask."""
+    env = sync_free_env if task == "thin_obstacle" else make_env(task, 4, episode_length=12, sync_free_resets=True)
     env.get_observations()
     for _ in range(3):
         env.step(torch.zeros(env.num_envs, env.num_actions))
