@@ -86,7 +86,9 @@ def _count(fn) -> tuple[Counter, int]:
 def step_op_counts(env, warmup: int = 3) -> dict:
     """Top-level torch ops of one ``env.step`` with zero actions in which no episode ends, and of one in which env
     0 reaches its time-out (the reset of one env), after ``warmup`` steps; ``{"no_reset" | "reset": {"total",
-    "parts": {part: ops}, "host_copies"}}``. Steps ``env`` by ``warmup + 2`` control steps."""
+    "parts": {part: ops}, "host_copies"}}``. Steps ``env`` by ``warmup + 2`` control steps. With
+    ``env.sync_free_resets`` (the default off the CPU) the reset path runs at every step, so there the step that
+    ends no episode counts its ops too."""
     actions = torch.zeros(env.num_envs, env.num_actions, device=env.device)
     for _ in range(warmup):
         env.step(actions)
