@@ -24,12 +24,6 @@ def drop_idle_steps(ep_extras: list[dict]) -> None:
     counted = [i for i, info in enumerate(ep_extras) if EPISODES_ENDED in info]
     if not counted:
         return
-    counts = [torch.as_tensor(ep_extras[i][EPISODES_ENDED]).reshape(()).float() for i in counted]
-    counts = torch.stack([c.to(counts[0].device) for c in counts]).tolist()
-    idle = set()
-    for i, n in zip(counted, counts, strict=True):
-        if n > 0:
-            del ep_extras[i][EPISODES_ENDED]
-        else:
-            idle.add(i)
+    counts = torch.stack([torch.as_tensor(ep_extras[i].pop(EPISODES_ENDED)).reshape(()) for i in counted]).tolist()
+    idle = {i for i, n in zip(counted, counts, strict=True) if n == 0}
     ep_extras[:] = [info for i, info in enumerate(ep_extras) if i not in idle]
