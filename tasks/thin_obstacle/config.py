@@ -126,8 +126,9 @@ class LayoutPool:
     within the field (a mirror keeps every distance, so the spacing holds): each episode's layout has the
     distribution of a fresh throw. The pool is thrown anew after ``refresh`` draws (a host-side count, no
     synchronisation) and whenever the layout's settings change (e.g. a density curriculum changes the number of
-    boxes). By default (``corridor_layout``) the pool holds one layout per env and is thrown anew every 24 resets,
-    one PPO iteration's steps at most."""
+    boxes). By default (``corridor_layout``) the pool holds one layout per env and is thrown anew every 24 draws,
+    one PPO iteration's steps at most (exactly one where the reset path runs at every step,
+    ``EnvCfg.sync_free_resets``)."""
 
     def __init__(self, size: int, refresh: int):
         if size < 1 or refresh < 1:
@@ -184,8 +185,8 @@ def corridor_layout(env, env_mask: torch.Tensor, *, min_spacing: float = MIN_SPA
       edge ``ObstacleCfg.thickness`` and height ``ObstacleCfg.height`` (uniform in the ranges), no yaw; they stand
       on the ground under their center. The other box slots are parked at ``PARK_Z``. The centers come from the
       env's :class:`LayoutPool` of ``pool_size`` layouts (None: as many as envs), thrown anew every
-      ``pool_refresh`` resets; ``pool_size=0`` throws them at every reset instead (the same distribution per
-      episode, several times the torch ops of a reset).
+      ``pool_refresh`` calls of this event; ``pool_size=0`` throws them at every reset instead (the same
+      distribution per episode, several times the torch ops of a reset).
     * Fences, slots ``K-2`` (+y) and ``K-1`` (-y): always active, axis-aligned boxes from ``wall_x[0]`` to
       ``wall_x[1]`` along x, ``wall_thickness`` x ``wall_height`` [m], centered ``wall_y`` to either side of the
       origin.
