@@ -431,7 +431,8 @@ class EnvCfg:
     """True: the reset path (episode log, resets of the done envs: masked, a no-op for the others) runs at every
     step, so the step never asks the host whether an episode ended; False: only at steps that end one, after that
     one host sync. None: True off the CPU (a sync stalls the GPU's queue; at 1024 envs every step ends an episode
-    anyway), False on the CPU (asking is free there). docs/benchmarking.md#a-step-without-a-host-sync"""
+    anyway), False on the CPU (asking is free there); evaluation and play set False (they read the episode ends on
+    the host at every step anyway). docs/benchmarking.md#a-step-without-a-host-sync"""
     faults: FaultCfg = field(default_factory=FaultCfg)
     """Fault injection for robustness tests (off by default)."""
 

@@ -33,6 +33,8 @@ def build_configs(args, play: bool = False):
         if args.policy not in POLICIES:
             raise UserError(f"unknown policy '{args.policy}'; available: {', '.join(POLICIES)}")
         train_cfg.policy = args.policy
+    if play:  # evaluate.py and play.py read the episode ends on the host at every step anyway (their counts)
+        env_cfg.sync_free_resets = False
     if getattr(args, "max_iterations", None) is not None:
         train_cfg.max_iterations = args.max_iterations
     if getattr(args, "logger", None):

@@ -158,3 +158,15 @@ def test_the_trainer_averages_only_the_steps_that_ended_episodes(sync_free_env, 
         else:
             assert it not in shares
     assert idle_steps > 0 and len(shares) > 0  # the case it checks: idle steps beside steps that ended episodes
+
+
+def test_training_leaves_the_choice_to_the_device_and_evaluation_asks():
+    from types import SimpleNamespace
+
+    from loco_warp.runner import build_configs
+
+    args = SimpleNamespace(task="thin_obstacle", set=[])
+    assert build_configs(args)[1].sync_free_resets is None  # off the CPU: sync-free
+    assert build_configs(args, play=True)[1].sync_free_resets is False  # evaluate.py, play.py: they sync anyway
+    args.set = ["env.sync_free_resets=True"]
+    assert build_configs(args, play=True)[1].sync_free_resets is True  # --set still decides
