@@ -49,6 +49,17 @@ def test_lever_overrides_reach_the_configs():
         lever_configs(args, Lever("bad", ("train.no_such_field=1",)), build_configs)
 
 
+def test_every_preset_lever_resolves_on_the_paper_task():
+    """Each preset's overrides name real config fields of thin_obstacle (a typo would fail only on the GPU host)."""
+    args = argparse.Namespace(task="thin_obstacle", num_envs=4, device="cpu", set=[])
+    for name, overrides in LEVERS.items():
+        lever_configs(args, Lever(name, overrides), build_configs)
+    env_cfg, _, _ = lever_configs(args, Lever("solver5", LEVERS["solver5"]), build_configs)
+    base_cfg, _, _ = lever_configs(args, Lever("default", LEVERS["default"]), build_configs)
+    assert (env_cfg.sim.iterations, env_cfg.sim.ls_iterations) == (5, 5)
+    assert (base_cfg.sim.iterations, base_cfg.sim.ls_iterations) == (10, 10)
+
+
 def test_unknown_lever_exits_with_the_presets():
     r = run_script("benchmark.py", "--device", "cpu", "--compare", "default,warp_speed")
     assert_one_line_error(r, "unknown lever warp_speed", ", ".join(LEVERS))
