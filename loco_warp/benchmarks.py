@@ -50,11 +50,11 @@ buffers on any device (on the CPU the same step runs eagerly through them, with 
 physics substeps launched eagerly instead of replayed as a captured graph (the reverse lever); ``synced_resets``:
 the env step's reset path only after a host sync that asks whether an episode ended (the CPU's way; the reverse
 lever off the CPU); ``solver5``: MuJoCo's solver capped at 5 Newton and 5 line-search iterations instead of 10 (on
-CUDA it stops early where every world has converged; at a thousand envs the physics graph's substeps are launch-bound,
-docs/benchmarking.md#on-an-h100-the-targets-measured; it changes the contacts' accuracy, so a faster row is a
-candidate for a learning curve, not a default); ``tok64``: 64 depth tokens a control step, the default before 16 (the reverse lever);
-``cudnn_bench``: cuDNN's algorithm timing for the depth CNN; ``nhwc``: the depth CNN on channels-last images on CUDA
-too; ``fused_adam``: Adam's fused step; ``update_fast``: those three together."""
+CUDA it stops early where every world has converged), for where the physics substeps are latency-bound
+(docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the contacts' accuracy, so a faster row is a
+candidate for a learning curve, not a default; ``tok64``: 64 depth tokens a control step, the default before 16 (the
+reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN; ``nhwc``: the depth CNN on channels-last
+images on CUDA too; ``fused_adam``: Adam's fused step; ``update_fast``: those three together."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",
