@@ -35,9 +35,10 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "sim_eager": ("env.sim.use_graph=False",),
     "synced_resets": ("env.sync_free_resets=False",),
     "solver5": ("env.sim.iterations=5", "env.sim.ls_iterations=5"),
-    "ep2": ("train.ppo.num_learning_epochs=2",),
+    "tile": ("train.model.scan.experimental.reduce=tile",),
+    "ep3": ("train.ppo.num_learning_epochs=3",),
+    "tile_ep3": ("train.model.scan.experimental.reduce=tile", "train.ppo.num_learning_epochs=3"),
     "mb2": ("train.ppo.min_mini_batches=2",),
-    "shuffle_ep2": ("train.model.scan.experimental.reduce=shuffle", "train.ppo.num_learning_epochs=2"),
     "tok64": ("train.model.num_tokens=64",),
     "cudnn_bench": ("train.cudnn_benchmark=True",),
     "nhwc": ("train.model.channels_last=True",),
@@ -47,21 +48,21 @@ LEVERS: dict[str, tuple[str, ...]] = {
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
 (:class:`BenchCfg`)) on top of the task's configs and the command line's ``--set``. ``default``: none; ``amp``: bf16
 autocast of the policy trunk; ``compile``: ``torch.compile`` of actor and critic; ``fast_math``, ``shuffle``,
-``split2``/``split4``: the fused CUDA scan's experimental backward levers; ``eager_act``: rsl-rl's eager act step in
-the rollout instead of its CUDA graph (the reverse lever on CUDA); ``graph_act``: the act step through the graph's
-buffers on any device (on the CPU the same step runs eagerly through them, with nothing to gain); ``sim_eager``: the
-physics substeps launched eagerly instead of replayed as a captured graph (the reverse lever); ``synced_resets``:
-the env step's reset path only after a host sync that asks whether an episode ended (the CPU's way; the reverse
-lever off the CPU); ``solver5``: MuJoCo's solver capped at 5 Newton and 5 line-search iterations instead of 10 (on
-CUDA it stops early where every world has converged), for where the physics substeps are latency-bound
-(docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the contacts' accuracy, so a faster row is a
-candidate for a learning curve, not a default; ``ep2``: two PPO epochs instead of three, ``mb2``: at least two
-mini-batches instead of four, ``shuffle_ep2``: ``shuffle`` and ``ep2`` together (fewer gradient steps change the
-learning, not only the speed: each needs a learning curve before it is a default,
-docs/benchmarking.md#fewer-gradient-steps-mini-batches-and-epochs); ``tok64``: 64 depth tokens a control step,
-the default before 16 (the reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN;
-``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step; ``update_fast``:
-those three together."""
+``split2``/``split4``: the fused CUDA scan's experimental backward levers (``shuffle`` is the default; ``tile``: the
+reverse lever, Warp's tile reduction); ``eager_act``: rsl-rl's eager act step in the rollout instead of its CUDA graph
+(the reverse lever on CUDA); ``graph_act``: the act step through the graph's buffers on any device (on the CPU the same
+step runs eagerly through them, with nothing to gain); ``sim_eager``: the physics substeps launched eagerly instead of
+replayed as a captured graph (the reverse lever); ``synced_resets``: the env step's reset path only after a host sync
+that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``solver5``: MuJoCo's solver capped
+at 5 Newton and 5 line-search iterations instead of 10 (on CUDA it stops early where every world has converged), for
+where the physics substeps are latency-bound (docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the
+contacts' accuracy, so a faster row is a candidate for a learning curve, not a default; ``ep3``: three PPO epochs, the
+paper's, instead of the default two (the reverse lever); ``tile_ep3``: ``tile`` and ``ep3``, the defaults before
+docs/benchmarking.md#two-epochs-and-the-shuffle-reduction; ``mb2``: at least two mini-batches instead of four (fewer
+gradient steps change the learning, not only the speed: a learning curve before a default); ``tok64``: 64 depth tokens a
+control step, the default before 16 (the reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN;
+``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step; ``update_fast``: those
+three together."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",

@@ -13,17 +13,20 @@ SCAN_IMPLS = ("auto", "fused", "cpu", "chunked", "warp", "reference")
 
 @dataclass(kw_only=True)
 class ExperimentalScanCfg:
-    """Levers of the fused CUDA scan's backward that are built and checked against the reference
-    (scripts/gpu_host/scancheck.py) but not yet timed: each is off by default until a GPU timing shows a gain
-    (docs/benchmarking.md#fast-math-and-a-shuffle-reduction-not-yet-timed)."""
+    """Levers of the fused CUDA scan's backward, each built and checked against the reference
+    (scripts/gpu_host/scancheck.py). A lever is on by default once a GPU timing shows a gain and a learning curve
+    shows it learns as before: the shuffle reduction is; fast math, the state split and the register cap are off
+    (docs/benchmarking.md#two-epochs-and-the-shuffle-reduction)."""
 
     fast_math: bool = False
     """CUDA fast math (approximate exp, log and division; denormals flushed) for the Warp scan kernels. A Warp
     module option, so one setting holds for the whole process (the last model built sets it); ignored on the
     CPU."""
-    reduce: str = "tile"
-    """How the fused backward sums dB and dC over a block's channels per token: "tile" (Warp's ``tile_sum``) or
-    "shuffle" (warp shuffles and one barrier; CUDA only, elsewhere it runs "tile")."""
+    reduce: str = "shuffle"
+    """How the fused backward sums dB and dC over a block's channels per token: "shuffle" (warp shuffles and one
+    barrier; CUDA only, elsewhere it runs "tile") or "tile" (Warp's ``tile_sum``). "shuffle": a 4-7% shorter
+    update at 1024 envs, the same sums up to the order of the float additions, learning as "tile" does
+    (docs/benchmarking.md#two-epochs-and-the-shuffle-reduction)."""
     state_split: int = 1
     """Passes of the fused backward over the SSM states, 1, 2 or 4: fewer registers per thread, one sweep of the
     sequence per pass (docs/benchmarking.md#registers-of-the-scans-backward)."""
@@ -171,8 +174,9 @@ class PPOCfg:
     """Entropy bonus."""
     learning_rate: float = 2e-4
     """Adam learning rate (the paper's); with the adaptive schedule only the starting value."""
-    num_learning_epochs: int = 3
-    """Passes over the rollout per iteration."""
+    num_learning_epochs: int = 2
+    """Passes over the rollout per iteration. 2 (the paper's 3): at 1024 envs on a GPU the update takes two thirds of
+    the time and learns per iteration as three passes do (docs/learning.md#two-ppo-epochs-or-three-at-1024-envs)."""
     mini_batch_size: int = 12288
     """Largest mini-batch [samples]: ``num_mini_batches = max(min_mini_batches, ceil(samples / mini_batch_size))``
     (at most one env per mini-batch). At 4096 envs x 24 steps: 8 mini-batches of 12288 samples; the paper's

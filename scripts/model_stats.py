@@ -19,7 +19,7 @@ from loco_warp.cli import Parser, positive_int, run_main
 from loco_warp.commands.model_stats import run
 from loco_warp.models import POLICIES
 from loco_warp.models.scan import REDUCTIONS, STATE_SPLITS
-from loco_warp.train_cfg import SCAN_IMPLS, ModelCfg
+from loco_warp.train_cfg import SCAN_IMPLS, ExperimentalScanCfg, ModelCfg
 
 
 def main() -> None:
@@ -48,7 +48,7 @@ def main() -> None:
                    help="tokens between the states the fused scan stores for its backward (scan_impl fused)")
     p.add_argument("--scan_fast_math", action="store_true",
                    help="CUDA fast math (approximate exp/log/division) for the Warp scan kernels")
-    p.add_argument("--scan_reduce", default="tile", choices=list(REDUCTIONS),
+    p.add_argument("--scan_reduce", default=ExperimentalScanCfg().reduce, choices=list(REDUCTIONS),
                    help="how the fused scan's backward sums dB/dC over channels")
     p.add_argument("--scan_state_split", type=int, default=1, choices=list(STATE_SPLITS),
                    help="passes of the fused scan's backward over the 16 states (fewer registers per thread)")

@@ -11,6 +11,7 @@ from conftest import assert_one_line_error, run_script
 from loco_warp.benchmarks import LEVERS, Lever, lever_configs, parse_levers
 from loco_warp.cli import UserError
 from loco_warp.runner import build_configs
+from loco_warp.train_cfg import to_rsl_rl
 
 
 def test_presets_and_adhoc_levers_in_order():
@@ -58,6 +59,17 @@ def test_every_preset_lever_resolves_on_the_paper_task():
     base_cfg, _, _ = lever_configs(args, Lever("default", LEVERS["default"]), build_configs)
     assert (env_cfg.sim.iterations, env_cfg.sim.ls_iterations) == (5, 5)
     assert (base_cfg.sim.iterations, base_cfg.sim.ls_iterations) == (10, 10)
+
+
+def test_reverse_levers_restore_the_former_update():
+    """Default: two epochs and the shuffle reduction, in rsl-rl's config and the model's layers; ``tile_ep3`` gives
+    back three epochs and the tile reduction (the update of the former defaults, for same-card ratios)."""
+    args = argparse.Namespace(task="thin_obstacle", num_envs=4, device="cpu", set=[])
+    for name, epochs, reduce in (("default", 2, "shuffle"), ("tile_ep3", 3, "tile"), ("ep3", 3, "shuffle")):
+        _, train_cfg, _ = lever_configs(args, Lever(name, LEVERS[name]), build_configs)
+        rsl = to_rsl_rl(train_cfg, num_envs=4)
+        assert rsl["algorithm"]["num_learning_epochs"] == epochs, name
+        assert rsl["actor"]["scan_reduce"] == rsl["critic"].get("scan_reduce", reduce) == reduce, name
 
 
 def test_unknown_lever_exits_with_the_presets():

@@ -64,13 +64,13 @@ def test_every_model_field_is_settable_saved_and_read_back():
         train = _configs(f"train.model.{path}={value!r}")
         assert to_dict(train.model) == to_dict(m), path
     train = _configs("train.model.d_model=64", "train.model.proprio_hidden=[64, 32]", "train.model.activation=relu",
-                     "train.model.scan.impl=chunked", "train.model.scan.experimental.reduce=shuffle",
+                     "train.model.scan.impl=chunked", "train.model.scan.experimental.reduce=tile",
                      "train.model.scan.experimental.max_registers=128")
     saved = json.loads(json.dumps(to_dict(train)))  # as config.json holds it
     back = model_cfg_from_dict(saved["model"])
     assert back == train.model and back.proprio_hidden == (64, 32)
     actor = to_rsl_rl(train, 8)["actor"]
-    assert actor["d_model"] == 64 and actor["scan_reduce"] == "shuffle" and actor["scan_max_registers"] == 128
+    assert actor["d_model"] == 64 and actor["scan_reduce"] == "tile" and actor["scan_max_registers"] == 128
     assert actor["scan_impl"] == "chunked" and actor["activation"] == "relu"
     assert to_rsl_rl(TrainCfg(), 8)["actor"]["scan_max_registers"] == 0  # None: the compiler's choice
 

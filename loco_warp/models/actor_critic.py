@@ -115,7 +115,7 @@ class TokenModel(nn.Module):
         scan_block: int = 256,
         scan_chunk: int = 16,
         scan_fast_math: bool = False,
-        scan_reduce: str = "tile",
+        scan_reduce: str = "shuffle",
         scan_state_split: int = 1,
         scan_max_registers: int = 0,
         checkpoint_layers: bool = False,

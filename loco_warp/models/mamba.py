@@ -27,7 +27,7 @@ from .scan import FP32_ONLY, REDUCTIONS, auto_impl, selective_scan, tiled_bwd_ke
 
 class MambaLayer(nn.Module):
     def __init__(self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2, scan_impl: str = "auto",
-                 scan_block: int = 256, scan_chunk: int = 16, scan_reduce: str = "tile", scan_state_split: int = 1,
+                 scan_block: int = 256, scan_chunk: int = 16, scan_reduce: str = "shuffle", scan_state_split: int = 1,
                  scan_max_registers: int = 0):
         super().__init__()
         self.d_model, self.d_state, self.d_conv = d_model, d_state, d_conv
