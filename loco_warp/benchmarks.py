@@ -35,6 +35,7 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "sim_eager": ("env.sim.use_graph=False",),
     "synced_resets": ("env.sync_free_resets=False",),
     "solver5": ("env.sim.iterations=5", "env.sim.ls_iterations=5"),
+    "dt10": ("env.sim.dt=0.01", "env.sim.substeps=4", "env.obstacles.contact_timeconst=0.02"),
     "tile": ("train.model.scan.experimental.reduce=tile",),
     "ep3": ("train.ppo.num_learning_epochs=3",),
     "tile_ep3": ("train.model.scan.experimental.reduce=tile", "train.ppo.num_learning_epochs=3"),
@@ -56,8 +57,11 @@ replayed as a captured graph (the reverse lever); ``synced_resets``: the env ste
 that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``solver5``: MuJoCo's solver capped
 at 5 Newton and 5 line-search iterations instead of 10 (on CUDA it stops early where every world has converged), for
 where the physics substeps are latency-bound (docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the
-contacts' accuracy, so a faster row is a candidate for a learning curve, not a default; ``ep3``: three PPO epochs, the
-paper's, instead of the default two (the reverse lever); ``tile_ep3``: ``tile`` and ``ep3``, the defaults before
+contacts' accuracy, so a faster row is a candidate for a learning curve, not a default; ``dt10``: ``thin_obstacle``'s 40
+ms control step as 4 physics steps of 10 ms instead of 8 of 5 ms, the obstacle contacts at MuJoCo's default time
+constant of 0.02 s (its floor is 2 dt); half the physics launches, other dynamics: a candidate likewise
+(docs/benchmarking.md#fewer-physics-steps); ``ep3``: three PPO epochs, the paper's, instead of the default two (the
+reverse lever); ``tile_ep3``: ``tile`` and ``ep3``, the defaults before
 docs/benchmarking.md#two-epochs-and-the-shuffle-reduction; ``mb2``: at least two mini-batches instead of four (fewer
 gradient steps change the learning, not only the speed: a learning curve before a default); ``tok64``: 64 depth tokens a
 control step, the default before 16 (the reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN;

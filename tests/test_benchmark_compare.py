@@ -59,6 +59,9 @@ def test_every_preset_lever_resolves_on_the_paper_task():
     base_cfg, _, _ = lever_configs(args, Lever("default", LEVERS["default"]), build_configs)
     assert (env_cfg.sim.iterations, env_cfg.sim.ls_iterations) == (5, 5)
     assert (base_cfg.sim.iterations, base_cfg.sim.ls_iterations) == (10, 10)
+    dt_cfg, _, _ = lever_configs(args, Lever("dt10", LEVERS["dt10"]), build_configs)  # the same 40 ms control step
+    assert dt_cfg.sim.dt * dt_cfg.sim.substeps == pytest.approx(base_cfg.sim.dt * base_cfg.sim.substeps) == 0.04
+    assert dt_cfg.sim.substeps == base_cfg.sim.substeps // 2 and dt_cfg.obstacles.contact_timeconst >= 2 * dt_cfg.sim.dt
 
 
 def test_reverse_levers_restore_the_former_update():
