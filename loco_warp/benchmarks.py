@@ -98,12 +98,12 @@ class Lever:
     overrides: tuple[str, ...] = ()
 
     def cuda_only(self) -> str | None:
-        """Why this lever needs CUDA (the first of its overrides that does nothing on the CPU), or None."""
-        for o in self.overrides:
-            path = o.split("=", 1)[0]
-            if path in CUDA_ONLY:
-                return f"{path} is {CUDA_ONLY[path]}, which does nothing on the CPU"
-        return None
+        """Why this lever needs CUDA (each of its overrides does nothing on the CPU: the first one's reason), or
+        None. A lever that also sets something else (``tile_ep3``: the epochs) runs on the CPU too."""
+        paths = [o.split("=", 1)[0] for o in self.overrides]
+        if not paths or any(p not in CUDA_ONLY for p in paths):
+            return None
+        return f"{paths[0]} is {CUDA_ONLY[paths[0]]}, which does nothing on the CPU"
 
 
 def parse_levers(compare: str | None, adhoc: list[str] | None) -> list[Lever]:

@@ -43,6 +43,7 @@ def test_lever_overrides_reach_the_configs():
     assert bench.torch_compile_mode == "default"
     assert args.set == ["train.num_steps_per_env=6"]  # the command line's list is left as it was
     assert Lever("f", LEVERS["fast_math"]).cuda_only() and Lever("a", LEVERS["amp"]).cuda_only() is None
+    assert Lever("t", LEVERS["tile"]).cuda_only() and Lever("te", LEVERS["tile_ep3"]).cuda_only() is None
     _, graph_cfg, _ = lever_configs(args, Lever("graph_act", LEVERS["graph_act"]), build_configs)
     assert graph_cfg.ppo.cuda_graph_act and not train_cfg.ppo.cuda_graph_act
     assert Lever("g", LEVERS["graph_act"]).cuda_only() is None  # the CPU runs its eager path
