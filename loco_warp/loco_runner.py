@@ -32,7 +32,7 @@ from .distributed import check_ranks_in_sync, init_process_group, rank_merging_l
 from .episode_log import drop_idle_steps
 from .errors import TrainingError, UserError
 from .rollout_stats import BLIND_SPREAD, action_spread, padding_waste
-from .stops import StopAfterIteration, TrainingInterrupted, is_out_of_memory
+from .stops import StopAfterIteration, TimeBudgetReached, TrainingInterrupted, is_out_of_memory
 
 
 class LocoRunner(OnPolicyRunner):
@@ -42,7 +42,8 @@ class LocoRunner(OnPolicyRunner):
     be written (disk full) stops training with one line (:class:`~loco_warp.errors.TrainingError`) and saves
     nothing over the last good checkpoint. Ctrl-C (SIGINT) or SIGTERM finishes the iteration in progress,
     writes a final checkpoint of it and stops (:class:`TrainingInterrupted`); a second one of either abandons
-    the iteration and stops at once, without a final checkpoint."""
+    the iteration and stops at once, without a final checkpoint. With ``max_minutes`` in its config
+    (``train.max_minutes``) training ends, as a finished run, after the iteration that spends that budget."""
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None = None, device: str = "cpu",
                  keep_checkpoints: int = 5):
@@ -56,6 +57,7 @@ class LocoRunner(OnPolicyRunner):
             self.iteration_callbacks.append(check_ranks_in_sync)
         self._guard_writer_start()
         self._log_episode_steps_only()
+        self._stop_at_the_time_budget()
         self.iteration_callbacks.append(LocoRunner._check_policy_finite)
         self.iteration_callbacks.append(LocoRunner._log_rollout_health)
         self.iteration_callbacks.append(LocoRunner._stop_if_interrupted)
@@ -112,6 +114,36 @@ class LocoRunner(OnPolicyRunner):
             return log(*args, **kwargs)
 
         self.logger.log = log_ended_steps
+
+    def _stop_at_the_time_budget(self) -> None:
+        """With ``max_minutes`` in the config (read at every iteration): after each iteration's log, if that many
+        minutes have passed since :meth:`learn` began (on every rank of a distributed run, the longest rank's clock
+        decides, one all-reduce an iteration), write the iteration's checkpoint and raise :class:`TimeBudgetReached`,
+        with rsl-rl's abort of the log writer turned into its normal stop (the run finished, it did not fail)."""
+        log = self.logger.log
+
+        def log_then_check_the_budget(*args, **kwargs):
+            out = log(*args, **kwargs)
+            budget = self.cfg.get("max_minutes")
+            if not budget:
+                return out
+            minutes = (time.time() - self._learn_t0) / 60.0
+            spent = minutes >= budget
+            if self.is_distributed:
+                flag = torch.tensor([float(spent)], device=self.device)
+                torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+                spent = bool(flag.item())
+            if not spent:
+                return out
+            it = self.current_learning_iteration
+            path = None
+            if self.logger.writer is not None and self.logger.log_dir:
+                path = os.path.join(self.logger.log_dir, f"model_{it}.pt")
+                self.save(path)
+            self.logger.abort_logging_writer = self.logger.stop_logging_writer  # a finished run, not an aborted one
+            raise TimeBudgetReached(it, path, minutes)
+
+        self.logger.log = log_then_check_the_budget
 
     # --- checkpoints -------------------------------------------------------------------------------
     def save(self, path: str, infos: dict | None = None) -> None:
@@ -187,6 +219,11 @@ class LocoRunner(OnPolicyRunner):
         try:
             with self._sigint_finishes_the_iteration():
                 super().learn(num_learning_iterations, init_at_random_ep_len=init_at_random_ep_len)
+        except TimeBudgetReached as stop:
+            self.logger.__dict__.pop("abort_logging_writer", None)
+            where = f"final checkpoint {stop.checkpoint}" if stop.checkpoint else "no log folder, no checkpoint"
+            print(f"time budget of {self.cfg['max_minutes']:g} min spent after iteration {stop.iteration} "
+                  f"({stop.minutes:.2f} min of training); {where}", flush=True)
         except StopAfterIteration as stop:
             where = (f"final checkpoint {stop.checkpoint}" if stop.checkpoint
                      else "no log folder, so no checkpoint was written")

@@ -37,6 +37,8 @@ def build_configs(args, play: bool = False):
         env_cfg.sync_free_resets = False
     if getattr(args, "max_iterations", None) is not None:
         train_cfg.max_iterations = args.max_iterations
+    if getattr(args, "max_minutes", None) is not None:
+        train_cfg.max_minutes = args.max_minutes
     if getattr(args, "logger", None):
         train_cfg.logger = args.logger
     if getattr(args, "log_project_name", None):  # as Isaac Lab: the project of either service

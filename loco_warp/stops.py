@@ -1,8 +1,10 @@
-"""How a training run stops other than by finishing: a signal (Ctrl-C, SIGTERM) and GPU memory running out.
+"""How a training run stops other than by finishing: a signal (Ctrl-C, SIGTERM), its time budget spent and GPU
+memory running out.
 
 :class:`TrainingInterrupted` is what :meth:`loco_warp.loco_runner.LocoRunner.learn` raises after a signal,
-:class:`StopAfterIteration` its internal unwinding, :func:`is_out_of_memory` the test that turns an allocation
-failure into one line.
+:class:`StopAfterIteration` its internal unwinding, :class:`TimeBudgetReached` the unwinding after the iteration
+that spent ``train.max_minutes`` (learn() then returns as at the last iteration), :func:`is_out_of_memory` the
+test that turns an allocation failure into one line.
 """
 
 from __future__ import annotations
@@ -39,6 +41,15 @@ class TrainingInterrupted(KeyboardInterrupt):
     def exit_code(self) -> int:
         """128 + the signal number, as a shell reports a process that the signal ended."""
         return 128 + int(self.signum)
+
+
+class TimeBudgetReached(BaseException):
+    """Raised after the log of the first iteration that ended ``max_minutes`` into training, once its checkpoint
+    is written (``checkpoint``: its path, or None without a log folder); ``minutes``: the training time then."""
+
+    def __init__(self, iteration: int, checkpoint: str | None, minutes: float):
+        super().__init__(iteration, checkpoint, minutes)
+        self.iteration, self.checkpoint, self.minutes = iteration, checkpoint, minutes
 
 
 class StopAfterIteration(BaseException):

@@ -251,6 +251,11 @@ class TrainCfg:
     """Rollout length per env per iteration."""
     max_iterations: int = 1500
     """Learning iterations."""
+    max_minutes: float | None = None
+    """Training time budget [min] (``--max_minutes``): training ends after the first iteration that finishes this
+    long after this run's first iteration began (the env's build and the kernels' compile before it do not count;
+    a resumed run counts from its own start), with that iteration's checkpoint written, as a normal end. None: no
+    budget, ``max_iterations`` alone ends the run. For runs that ask what a given number of minutes trains."""
     save_interval: int = 50
     """Checkpoint every this many iterations (and at the end)."""
     init_at_random_ep_len: bool = True
@@ -306,6 +311,7 @@ def to_rsl_rl(cfg: TrainCfg, num_envs: int, run_name: str = "") -> dict:
     return {
         "num_steps_per_env": cfg.num_steps_per_env,
         "save_interval": cfg.save_interval,
+        "max_minutes": cfg.max_minutes,
         "run_name": run_name,
         "logger": writer_cfg(cfg),
         "wandb_project": cfg.wandb_project,

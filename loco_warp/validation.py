@@ -180,8 +180,8 @@ CONSTRAINTS: dict[type, dict[str, Bound | OneOf]] = {
     ExperimentalScanCfg: {"reduce": OneOf(_reductions), "state_split": OneOf(_state_splits),
                           "max_registers": Bound(32, 255)},
     TrainCfg: {"policy": OneOf(_policies), "logger": OneOf(lambda: LOGGERS), "num_steps_per_env": AT_LEAST_ONE,
-               "max_iterations": AT_LEAST_ONE, "save_interval": AT_LEAST_ONE, "torch_memory_fraction": UNIT_OPEN_LO,
-               "init_noise_std": NOISE_STD},
+               "max_iterations": AT_LEAST_ONE, "max_minutes": POSITIVE, "save_interval": AT_LEAST_ONE,
+               "torch_memory_fraction": UNIT_OPEN_LO, "init_noise_std": NOISE_STD},
 }
 """Per-class, per-field limits beyond the type: a :class:`Bound` for numbers (each element of a tuple) or a
 :class:`OneOf` for names. Entries for fields a class does not have are ignored (tests keep the table current)."""

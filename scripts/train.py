@@ -14,7 +14,7 @@ steps into ``<run>/videos/``; the git state of the code goes to ``<run>/git/``.
 
 from __future__ import annotations
 
-from loco_warp.cli import make_parser, non_negative_int, positive_int, run_main
+from loco_warp.cli import make_parser, non_negative_int, positive_float, positive_int, run_main
 from loco_warp.commands.train import run
 from loco_warp.train_cfg import LOGGERS
 from loco_warp.video import parse_size
@@ -25,6 +25,9 @@ def main() -> None:
     p.add_argument("--policy", default=None, help="mamba (default), transformer, concat, proprio_mlp, "
                    "mamba_vision, transformer_vision")
     p.add_argument("--max_iterations", type=positive_int, default=None, help="learning iterations")
+    p.add_argument("--max_minutes", type=positive_float, default=None, metavar="M",
+                   help="training time budget: stop after the first iteration that ends M minutes after training "
+                        "began (env build and kernel compile not counted), with its checkpoint (train.max_minutes)")
     p.add_argument("--run_name", default=None, help="suffix of the run folder")
     p.add_argument("--log_dir", default=None, help="run folder (default logs/<task>/<timestamp>)")
     p.add_argument("--log_root", default="logs", help="root of the default run folders")

@@ -208,3 +208,54 @@ def test_sigterm_in_process_saves_the_iteration_in_progress_and_restores_the_han
     assert e.value.signum == signal.SIGTERM and e.value.exit_code == 143
     assert read_checkpoint(e.value.checkpoint)["iter"] == 1
     assert signal.getsignal(signal.SIGTERM) is previous
+
+
+def test_time_budget_ends_training_after_the_iteration_that_spends_it(bare_env, tmp_path, monkeypatch, capsys):
+    """``max_minutes``: the iteration during which the budget runs out is logged and saved, then learn() returns
+    as at its last iteration (no exception, the log writer stopped, not aborted); a later learn() counts anew."""
+    import loco_warp.loco_runner as loco_runner
+
+    offset = [0.0]  # a clock that jumps an hour during iteration 2's update
+
+    class Clock:
+        @staticmethod
+        def time():
+            return time.time() + offset[0]
+
+    monkeypatch.setattr(loco_runner, "time", Clock)
+    runner = _runner(bare_env, str(tmp_path))
+    runner.cfg["save_interval"] = 1000
+    runner.cfg["max_minutes"] = 30.0
+    update, calls = runner.alg.update, []
+
+    def update_that_takes_an_hour():
+        calls.append(1)
+        if len(calls) == 3:
+            offset[0] += 3600.0
+        return update()
+
+    runner.alg.update = update_that_takes_an_hour
+    runner.learn(50)
+    assert runner.current_learning_iteration == 2 and len(calls) == 3
+    assert [os.path.basename(p) for p in list_checkpoints(str(tmp_path))] == ["model_2.pt", "model_0.pt"]
+    assert read_checkpoint(str(tmp_path / "model_2.pt"))["iter"] == 2
+    out = capsys.readouterr().out
+    assert "Learning iteration 2/50" in out  # the last iteration is logged before training ends
+    assert re.search(r"time budget of 30 min spent after iteration 2 \(6\d\.\d\d min of training\); "
+                     r"final checkpoint .*model_2\.pt", out), out[-2000:]
+    assert "abort_logging_writer" not in runner.logger.__dict__  # the writer's own abort is back
+    runner.learn(2)  # the budget counts from each learn(): two more iterations
+    assert runner.current_learning_iteration == 4
+
+
+@pytest.mark.parametrize("flag, needle", [
+    (["--max_minutes", "0"], "--max_minutes: expected a positive number, got 0"),
+    (["--max_minutes", "soon"], "--max_minutes: expected a positive number, got 'soon'"),
+    (["--set", "train.max_minutes=-1"], "train.max_minutes must be"),
+])
+def test_a_bad_time_budget_is_a_one_line_error(flag, needle, tmp_path, capsys):
+    code, _, err = _script("train.py", *SMALL, "--max_iterations", "2", "--log_root", str(tmp_path), *flag,
+                           capsys=capsys)
+    lines = err.strip().splitlines()
+    assert code != 0 and lines and lines[-1].startswith("error:") and needle in lines[-1], err[-2000:]
+    assert not glob.glob(str(tmp_path / "thin_walls" / "*" / "model_*.pt"))
