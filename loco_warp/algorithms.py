@@ -58,6 +58,9 @@ class LocoPPO(PPO):
     * ``noise_std_final`` / ``noise_std_iterations``: :meth:`anneal_noise` (docs/design.md#action-noise-ceiling).
     * ``noise_std_restart``: :meth:`restart_noise`, called by the runner when it resumes a run.
     * ``fused_optimizer``: the optimizer rsl-rl built, rebuilt with ``fused=True`` (one kernel per step).
+    * ``sync_free_update``: :meth:`update` without a host synchronisation per mini-batch
+      (:meth:`_update_without_host_sync`; implies ``fused_optimizer``); rsl-rl's update where RND or symmetry is
+      on.
     * ``cuda_graph_act``: :meth:`act` replays the act step from one CUDA graph
       (:class:`~loco_warp.act_graph.ActGraph`; True: eagerly through the same buffers on the CPU; None: on a CUDA
       device only); with ``torch.compile`` refused (True) or dropped (None) by :meth:`compile`.
@@ -66,7 +69,7 @@ class LocoPPO(PPO):
     def __init__(self, actor, critic, storage, max_learning_rate: float = 1e-2, min_learning_rate: float = 1e-5,
                  packed_trajectories: bool = True, noise_std_final: float = 0.0, noise_std_iterations: int = 250,
                  noise_std_restart: float = 0.0, cuda_graph_act: bool | None = None, fused_optimizer: bool = False,
-                 **kwargs) -> None:
+                 sync_free_update: bool = False, **kwargs) -> None:
         want = self.storage_class(actor, packed_trajectories)
         if isinstance(storage, PackedRolloutStorage) != (want is PackedRolloutStorage):
             raise TypeError(f"{type(self).__name__}(packed_trajectories={packed_trajectories}) needs a "
@@ -79,7 +82,9 @@ class LocoPPO(PPO):
         self.noise_std_restart = float(noise_std_restart)
         self._noise_std_init = _learned_std(getattr(actor, "distribution", None))
         super().__init__(actor, critic, storage, **kwargs)
-        if fused_optimizer:
+        self.sync_free_update = bool(sync_free_update)
+        self._lr_tensor: torch.Tensor | None = None  # the device's rate while a sync-free update runs
+        if fused_optimizer or self.sync_free_update:
             self.optimizer = _fused(self.optimizer)
         self.optimizer.register_step_pre_hook(lambda optimizer, args, kwargs: self.bound_learning_rate())
         self.bound_learning_rate()
@@ -159,7 +164,11 @@ class LocoPPO(PPO):
     def bound_learning_rate(self) -> None:
         """Clamp the rate (rsl-rl's ``learning_rate`` and every parameter group's) to ``[min_learning_rate,
         max_learning_rate]``. Runs before every optimizer step (a step pre-hook), after construction and after
-        :meth:`load`."""
+        :meth:`load`. During a sync-free update the rate is the device tensor every group holds, clamped in place
+        (no host sync)."""
+        if self._lr_tensor is not None:
+            self._lr_tensor.clamp_(self.min_learning_rate, self.max_learning_rate)
+            return
         lr = min(self.max_learning_rate, max(self.min_learning_rate, float(self.learning_rate)))
         self.learning_rate = lr
         for group in self.optimizer.param_groups:
@@ -173,10 +182,94 @@ class LocoPPO(PPO):
 
     def update(self):
         self._zero_missing_start_states()
-        out = super().update()
+        if self.sync_free_update and not self.rnd and not self.symmetry:
+            out = self._update_without_host_sync()
+        else:
+            out = super().update()
         self.noise_iteration += 1
         self.anneal_noise()
         return out
+
+    def _update_without_host_sync(self) -> tuple[dict[str, float], dict[str, float]]:
+        """rsl-rl's ``PPO.update`` (rsl-rl-lib 6.1; without RND and symmetry) with nothing that waits for the
+        device inside the mini-batch loop: the adaptive schedule's rate lives in a float32 device tensor that every
+        parameter group holds during the update (Adam's fused step reads it there), changed by ``torch.where`` on
+        the mini-batch's mean KL (rsl-rl: a Python ``if`` on it), bounded in place by :meth:`bound_learning_rate`;
+        the losses are summed on the device. After the loop: one read of the sums and the rate, the float rate back
+        into the groups (checkpoints and the log see floats, as before). Same mini-batches, losses and steps as
+        rsl-rl's, the rate rounded to float32 (tests/test_sync_free_update.py)."""
+        dev = self.device
+        sums = torch.zeros(3, device=dev)  # value, surrogate, entropy
+        lr = torch.tensor(float(self.learning_rate), device=dev, dtype=torch.float32)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self._lr_tensor = lr
+        if self.actor.is_recurrent or self.critic.is_recurrent:
+            generator = self.storage.recurrent_mini_batch_generator(self.num_mini_batches, self.num_learning_epochs)
+        else:
+            generator = self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs)
+        adaptive = self.desired_kl is not None and self.schedule == "adaptive"
+        try:
+            for batch in generator:
+                if self.normalize_advantage_per_mini_batch and batch.advantages.numel() > 1:
+                    with torch.no_grad():
+                        batch.advantages = (batch.advantages - batch.advantages.mean()) / (
+                            batch.advantages.std() + 1e-8)
+                with torch.amp.autocast(device_type=torch.device(dev).type, enabled=self.use_mixed_precision,
+                                        dtype=torch.bfloat16):
+                    self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                               stochastic_output=True)
+                    actions_log_prob = self.actor.get_output_log_prob(batch.actions)
+                    values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+                    distribution_params = self.actor.output_distribution_params
+                    entropy = self.actor.output_entropy
+                    if adaptive:
+                        with torch.no_grad():
+                            kl_mean = torch.mean(self.actor.get_kl_divergence(batch.old_distribution_params,
+                                                                              distribution_params))
+                            if self.is_multi_gpu:
+                                torch.distributed.all_reduce(kl_mean, op=torch.distributed.ReduceOp.SUM)
+                                kl_mean /= self.gpu_world_size
+                            down = torch.clamp(lr / 1.5, min=1e-5)
+                            up = torch.clamp(lr * 1.5, max=1e-2)
+                            grow = (kl_mean < self.desired_kl / 2.0) & (kl_mean > 0.0)
+                            lr.copy_(torch.where(kl_mean > self.desired_kl * 2.0, down, torch.where(grow, up, lr)))
+                            if self.is_multi_gpu:  # rank 0's rate, as rsl-rl broadcasts it
+                                torch.distributed.broadcast(lr, src=0)
+                    ratio = torch.exp(actions_log_prob - batch.old_actions_log_prob.squeeze(-1))
+                    surrogate = -batch.advantages.squeeze(-1) * ratio
+                    surrogate_clipped = -batch.advantages.squeeze(-1) * torch.clamp(
+                        ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
+                    surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
+                    if self.use_clipped_value_loss:
+                        value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                        value_loss = torch.max((values - batch.returns).pow(2),
+                                               (value_clipped - batch.returns).pow(2)).mean()
+                    else:
+                        value_loss = (batch.returns - values).pow(2).mean()
+                    entropy_loss = -entropy.mean()
+                    loss = surrogate_loss + self.value_loss_coef * value_loss + self.entropy_coef * entropy_loss
+                self.optimizer.zero_grad()
+                loss.backward()
+                if self.is_multi_gpu:
+                    self.reduce_parameters()
+                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+                self.optimizer.step()
+                sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_loss.detach()]).float()
+        finally:
+            self._lr_tensor = None
+            self.learning_rate = float(lr)  # the loop's one read of the device, with the sums below
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate
+        obs = self.storage.observations.flatten(0, 1)
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
+        value, surrogate, entropy = (sums / (self.num_learning_epochs * self.num_mini_batches)).tolist()
+        stats = {"Optimizer/learning_rate": self.learning_rate,
+                 "Model/mean_policy_std": self.actor.output_std.mean().item()}
+        self.storage.clear()
+        return {"value": value, "surrogate": surrogate, "entropy": entropy}, stats
 
     def _zero_missing_start_states(self) -> None:
         """Give the storage zero start states where a recurrent model had none to store: a model's state is None

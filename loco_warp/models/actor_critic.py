@@ -287,15 +287,21 @@ class TokenModel(nn.Module):
         p, dep = self._inputs(obs, obs.batch_dims)
         return self.features(p, dep)[0]
 
-    def unpad(self, y: torch.Tensor, masks) -> torch.Tensor:
-        """Head outputs of :meth:`trunk` features -> one row per valid sample."""
-        return unpad_trajectories(y, masks) if masks is not None and self.is_recurrent else y
+    def unpad(self, y: torch.Tensor, masks, obs: TensorDict | None = None) -> torch.Tensor:
+        """Head outputs of :meth:`trunk` features -> one row per valid sample. Packed env rows (``obs`` holds
+        ``episode_start``) have every step valid and come back as they are: rsl-rl's unpadding would select them
+        with the all-true mask, a boolean index that waits for the device (a host sync) for the same tensor."""
+        if masks is None or not self.is_recurrent:
+            return y
+        if obs is not None and EPISODE_START in obs.keys():  # noqa: SIM118 (TensorDict has no `in`)
+            return y
+        return unpad_trajectories(y, masks)
 
     def forward(self, obs: TensorDict, masks=None, hidden_state=None, stochastic_output: bool = False):
         feat = self.trunk(obs, masks, hidden_state)
         if self._share_features:  # a SharedValueHead reads these instead of running the trunk again
             self._feature_cache = (obs, masks, feat)
-        y = self.unpad(self.head(feat), masks)
+        y = self.unpad(self.head(feat), masks, obs)
         if self.distribution is not None:
             if stochastic_output:
                 self.distribution.update(y)

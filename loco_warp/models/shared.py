@@ -75,7 +75,7 @@ class SharedValueHead(nn.Module):
             feat = actor.trunk(obs, advance=False)
         else:
             raise RuntimeError("shared critic called on a mini-batch the actor has not just processed")
-        return actor.unpad(self.head(feat), masks)
+        return actor.unpad(self.head(feat), masks, obs)
 
     # The recurrent state is the actor's; the value head keeps none.
     def get_hidden_state(self):
