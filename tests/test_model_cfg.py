@@ -25,7 +25,15 @@ from loco_warp.errors import UserError
 from loco_warp.models import TokenModel
 from loco_warp.models.storage import PackedRolloutStorage
 from loco_warp.runner import build_configs, find_trained_policy, restore_model, saved_model
-from loco_warp.train_cfg import MODEL_ARGS, ModelCfg, TrainCfg, model_cfg_from_dict, to_rsl_rl
+from loco_warp.train_cfg import (
+    MODEL_ARGS,
+    ExperimentalScanCfg,
+    ModelCfg,
+    ScanCfg,
+    TrainCfg,
+    model_cfg_from_dict,
+    to_rsl_rl,
+)
 
 PRETRAINED = os.path.join(ROOT, "pretrained", "thin_walls", "mamba")
 SMALL = ModelCfg(d_model=32, num_tokens=32, proprio_hidden=(32,), head_hidden=(32,))
@@ -122,7 +130,9 @@ def test_banked_run_configs_hold_train_model_and_play(tmp_path):
         assert isinstance(train.get("model"), dict) and "policy_kwargs" not in train, path
     first_cfg = os.path.join(PRETRAINED, "runs", "thin_obstacle_mamba_cpu64_seed3", "config.json")
     with open(first_cfg) as f:
-        assert saved_model(json.load(f)) == ModelCfg(num_tokens=64)
+        # the scan's reduction then was the tile sum (saved; the default since is the shuffle)
+        tile = ScanCfg(experimental=ExperimentalScanCfg(reduce="tile"))
+        assert saved_model(json.load(f)) == ModelCfg(num_tokens=64, scan=tile)
     ckpt = sorted(n for n in os.listdir(PRETRAINED) if n.startswith("model_"))[-1]
     shutil.copy(os.path.join(PRETRAINED, ckpt), tmp_path / ckpt)
     shutil.copy(first_cfg, tmp_path / "config.json")
