@@ -220,6 +220,30 @@ class StochasticPolicy:
         self.policy.reset(dones)
 
 
+class StateResets:
+    """A recurrent policy whose carried state is dropped for every env after every ``every`` steps (on top of the
+    resets at episode ends), so that it remembers at most ``every`` steps: how much of a policy's behaviour rides on
+    the state it carries over long horizons (``evaluate.py --state_reset_every K``;
+    docs/learning.md#does-the-mambas-long-memory-help). The schedule counts the env's steps from the start, the
+    same for every env."""
+
+    def __init__(self, policy, every: int, num_envs: int, device) -> None:
+        if not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an integer >= 1, got {every!r}")
+        self.policy, self.every, self.steps = policy, every, 0
+        self._all = torch.ones(num_envs, dtype=torch.bool, device=device)
+
+    def __call__(self, obs):
+        actions = self.policy(obs)
+        self.steps += 1
+        if self.steps % self.every == 0:
+            self.policy.reset(self._all)
+        return actions
+
+    def reset(self, dones=None) -> None:
+        self.policy.reset(dones)
+
+
 def run_episodes(env, policy: Callable, episodes: int, progress: Callable[[int, int, int], None] | None = None,
                  progress_every: int = 100, trace: StepTrace | None = None) -> dict[str, np.ndarray]:
     """Roll ``policy`` (obs -> actions; its ``reset(dones)`` is called after every step) in a freshly built
@@ -420,7 +444,9 @@ def evaluation_markdown(report: dict) -> str:
     """The markdown of an evaluation report (the dict written as JSON by scripts/evaluate.py)."""
     meta = report["meta"]
     out = [f"# Evaluation ({meta['episodes']} episodes per run and task, seed {meta['seed']}, "
-           f"{meta.get('policy_output', 'deterministic')} policy)",
+           f"{meta.get('policy_output', 'deterministic')} policy"
+           + (f", its state dropped every {meta['state_reset_every']} steps" if meta.get("state_reset_every") else "")
+           + ")",
            "", "Per run (± = std over episodes; collisions over the episodes that met an obstacle):", ""]
     labels = {"task": "task", "policy": "policy", "train_task": "trained on"}
     out.append(markdown_table(report["runs"], {**labels, "run": "run", "episodes": "episodes",

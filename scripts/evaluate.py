@@ -62,6 +62,9 @@ def main() -> None:
     p.add_argument("--noise_scale", type=float, default=None, metavar="S",
                    help="with sampled actions, multiply the policy's action-noise std by S (0 < S; implies "
                         "--stochastic): how much of the gait rides on the noise")
+    p.add_argument("--state_reset_every", type=positive_int, default=None, metavar="K",
+                   help="drop a recurrent policy's carried state for every env after every K steps (on top of the "
+                        "episode ends): what its long memory is worth")
     p.add_argument("--trace", action="store_true",
                    help="also report the episodes' time course per 100 steps: running share, heading error, forward "
                         "speed, distance, obstacle contact")

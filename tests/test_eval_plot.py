@@ -632,3 +632,33 @@ def test_bank_links_a_segment_resumed_from_a_run_banked_under_another_name(tmp_p
     assert saved == {"run": "first_seg", "iteration": 5, "checkpoint": "model_5.pt"}
     bank_run(segment("third", 12, {"run": "elsewhere", "iteration": 7}), str(bank), "CPU")  # no segment ends at 7
     assert json.loads((bank / "runs" / "third" / "config.json").read_text())["resumed_from"]["run"] == "elsewhere"
+
+
+def test_state_resets_drop_every_envs_state_every_k_steps_and_refuse_a_stateless_policy(seeds, tmp_path):
+    from loco_warp.evaluation import StateResets
+
+    class Recurrent:  # a stand-in rsl-rl policy that records its resets
+        def __init__(self):
+            self.resets = []
+
+        def __call__(self, obs):
+            return torch.zeros(3)
+
+        def reset(self, dones=None):
+            self.resets.append(None if dones is None else dones.clone())
+
+    inner = Recurrent()
+    policy = StateResets(inner, 3, num_envs=2, device="cpu")
+    for step in range(1, 8):
+        policy(None)
+        policy.reset(torch.tensor([step == 5, False]))  # run_episodes' reset after every step
+    every_env = [d for d in inner.resets if bool(d.all())]
+    assert len(every_env) == 2 and len(inner.resets) == 7 + 2  # after steps 3 and 6, besides the episode ends
+    with pytest.raises(ValueError, match="every must be an integer >= 1"):
+        StateResets(inner, 0, num_envs=2, device="cpu")
+    _, runs = seeds  # proprio_mlp: nothing to reset
+    r = run("evaluate.py", "--checkpoint", runs[0], "--episodes", "2", "--num_envs", "2", "--device", "cpu",
+            "--out", str(tmp_path), "--state_reset_every", "24", *FAST)
+    assert r.returncode != 0 and "--state_reset_every" in r.stderr and "carries no state" in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith("error:")
+    assert not (tmp_path / "eval.json").exists()

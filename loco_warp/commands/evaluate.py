@@ -17,6 +17,7 @@ from ..evaluation import (
     DEFAULT_RUNS,
     EPISODES_PER_RUN,
     METRICS,
+    StateResets,
     StepTrace,
     StochasticPolicy,
     aggregate,
@@ -127,6 +128,10 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
 
         torch.manual_seed(env_cfg.seed)  # the action samples, reproducible per run
         policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
+    if args.state_reset_every:
+        if not getattr(trained.runner.alg.actor, "is_recurrent", False):
+            raise UserError(f"--state_reset_every: {path} is a {train_cfg.policy} policy, which carries no state")
+        policy = StateResets(policy, args.state_reset_every, env.num_envs, env.device)
     train_preset = ((trained.run_cfg or {}).get("env") or {}).get("reward_preset")
     if train_preset and train_preset != env_cfg.reward_preset:
         print(f"note: {path} was trained with reward preset '{train_preset}'; its returns here are under "
@@ -175,6 +180,7 @@ def _report(args, runs: list[dict], seed: int | None) -> dict:
             "overrides": args.set, "command": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "policy_output": ("deterministic" if not args.stochastic else "stochastic" if not args.noise_scale
                               else f"stochastic, noise x{args.noise_scale:g}"),
+            "state_reset_every": args.state_reset_every,
             "std": "population (ddof=0): over episodes per run, over runs' means",
             "episode_selection": "per-env quotas of consecutive episodes from the env's start, every one complete",
             "metrics": METRICS,
@@ -210,7 +216,8 @@ def _check_modes(args) -> None:
     if args.from_json:
         given = {"--checkpoint": args.checkpoint, "--task": args.task, "--episodes": args.episodes,
                  "--num_envs": args.num_envs, "--seed": args.seed, "--device": args.device,
-                 "--stochastic": args.stochastic or None, "--noise_scale": args.noise_scale, "--set": args.set or None}
+                 "--stochastic": args.stochastic or None, "--noise_scale": args.noise_scale, "--set": args.set or None,
+                 "--state_reset_every": args.state_reset_every}
         extra = [flag for flag, v in given.items() if v is not None]
         if extra:
             raise UserError(f"--from_json runs no episodes; {', '.join(extra)} would be ignored")
