@@ -440,13 +440,19 @@ def markdown_table(rows: Iterable[dict], label_cols: dict[str, str], rate_pm: bo
     return "\n".join(lines)
 
 
+def policy_output_label(meta: dict) -> str:
+    """How an eval.json's policy acted, for headers: ``meta["policy_output"]`` + " policy" ("deterministic
+    policy", "stochastic policy", ...), with ``state_reset_every`` K: ", its state dropped every K steps" after it."""
+    label = f"{meta.get('policy_output', 'deterministic')} policy"
+    every = meta.get("state_reset_every")
+    return f"{label}, its state dropped every {every} steps" if every else label
+
+
 def evaluation_markdown(report: dict) -> str:
     """The markdown of an evaluation report (the dict written as JSON by scripts/evaluate.py)."""
     meta = report["meta"]
     out = [f"# Evaluation ({meta['episodes']} episodes per run and task, seed {meta['seed']}, "
-           f"{meta.get('policy_output', 'deterministic')} policy"
-           + (f", its state dropped every {meta['state_reset_every']} steps" if meta.get("state_reset_every") else "")
-           + ")",
+           f"{policy_output_label(meta)})",
            "", "Per run (± = std over episodes; collisions over the episodes that met an obstacle):", ""]
     labels = {"task": "task", "policy": "policy", "train_task": "trained on"}
     out.append(markdown_table(report["runs"], {**labels, "run": "run", "episodes": "episodes",

@@ -205,10 +205,11 @@ def table_header(tasks: Sequence[str]) -> str:
 
 
 def tables_markdown(result: dict, meta: dict) -> str:
-    """Markdown of :func:`paper_tables`'s ``result``; ``meta`` gives ``runs`` and ``policy_output``."""
+    """Markdown of :func:`paper_tables`'s ``result``; ``meta`` gives ``runs`` and ``policy_output`` (how the
+    policies acted, e.g. "deterministic policy": :func:`~loco_warp.evaluation.policy_output_label`)."""
     runs = f"{meta['runs']} run{'s' if meta['runs'] != 1 else ''}"
     out = [f"# The LocoMamba paper's Tables 2 and 3 with our checkpoints ({runs} of "
-           f"{EPISODES_PER_RUN} episodes per checkpoint, {meta.get('policy_output', 'deterministic')} policy)", "",
+           f"{EPISODES_PER_RUN} episodes per checkpoint, {meta.get('policy_output', 'deterministic policy')})", "",
            f"Each checkpoint: the paper's protocol, R = {meta['runs']}: {PROTOCOL_SELECTION}. A policy's "
            "checkpoints are its seeds: mean ± std over the seeds of each seed's mean over its runs; with one seed, "
            "mean ± std over its runs. Collisions [control steps] over a run's episodes that met an obstacle. "

@@ -662,3 +662,12 @@ def test_state_resets_drop_every_envs_state_every_k_steps_and_refuse_a_stateless
     assert r.returncode != 0 and "--state_reset_every" in r.stderr and "carries no state" in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith("error:")
     assert not (tmp_path / "eval.json").exists()
+
+
+def test_reports_and_tables_name_a_dropped_state():
+    from loco_warp.evaluation import policy_output_label
+
+    assert policy_output_label({"policy_output": "deterministic"}) == "deterministic policy"
+    assert policy_output_label({}) == "deterministic policy"
+    assert (policy_output_label({"policy_output": "stochastic", "state_reset_every": 24})
+            == "stochastic policy, its state dropped every 24 steps")

@@ -22,6 +22,7 @@ from ..evaluation import (
     StochasticPolicy,
     aggregate,
     evaluation_markdown,
+    policy_output_label,
     protocol_report,
     run_episodes,
     summarize,
@@ -66,7 +67,7 @@ def run(args) -> None:
         f.write(text)
     print(f"wrote {json_path} and {md_path}")
     if args.table:
-        _write_tables(args, runs, report["meta"]["policy_output"], [json_path], out)
+        _write_tables(args, runs, policy_output_label(report["meta"]), [json_path], out)
 
 
 def _configs(args, task: str, checkpoint: str | None):
@@ -234,7 +235,7 @@ def _table_from_json(args) -> None:
         reports = load_reports(args.paths)
     except ValueError as e:
         raise UserError(str(e)) from None
-    outputs = {r["meta"].get("policy_output", "deterministic") for _, r in reports if isinstance(r.get("meta"), dict)}
+    outputs = {policy_output_label(r["meta"]) for _, r in reports if isinstance(r.get("meta"), dict)}
     if len(outputs) > 1:
         raise UserError(f"the eval.json files mix policy outputs ({', '.join(sorted(outputs))}); pass one kind")
     runs = [{**r, "source": path} for path, rep in reports for r in rep["runs"]]
