@@ -260,8 +260,7 @@ class LocoPPO(PPO):
         finally:
             self._lr_tensor = None
             self.learning_rate = float(lr)  # the loop's one read of the device, with the sums below
-            for group in self.optimizer.param_groups:
-                group["lr"] = self.learning_rate
+            self.bound_learning_rate()  # float groups again, the bounds exact (a float32 3e-4 is above 3e-4)
         obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
         self.critic.update_normalization(obs)

@@ -44,7 +44,7 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "cudnn_bench": ("train.cudnn_benchmark=True",),
     "nhwc": ("train.model.channels_last=True",),
     "fused_adam": ("train.ppo.fused_optimizer=True",),
-    "sync_update": ("train.ppo.sync_free_update=True",),
+    "synced_update": ("train.ppo.sync_free_update=False",),
     "update_fast": ("train.cudnn_benchmark=True", "train.model.channels_last=True", "train.ppo.fused_optimizer=True"),
 }
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
@@ -66,9 +66,10 @@ reverse lever); ``tile_ep3``: ``tile`` and ``ep3``, the defaults before
 docs/benchmarking.md#two-epochs-and-the-shuffle-reduction; ``mb2``: at least two mini-batches instead of four (fewer
 gradient steps change the learning, not only the speed: a learning curve before a default); ``tok64``: 64 depth tokens a
 control step, the default before 16 (the reverse lever); ``cudnn_bench``: cuDNN's algorithm timing for the depth CNN;
-``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step; ``sync_update``: the PPO
-update without a host sync per mini-batch (docs/benchmarking.md#an-update-without-host-syncs); ``update_fast``: those
-three together."""
+``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step;
+``synced_update``: rsl-rl's own PPO update, which waits for the device three times a mini-batch, instead of the
+default one without a host sync (the reverse lever, docs/benchmarking.md#an-update-without-host-syncs);
+``update_fast``: ``cudnn_bench``, ``nhwc`` and ``fused_adam`` together."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",

@@ -220,12 +220,13 @@ class PPOCfg:
     """Adam's fused implementation (``torch.optim.Adam(fused=True)``: one kernel for the whole parameter update,
     instead of rsl-rl's default multi-tensor one): the same update to rounding, fewer launches per mini-batch
     (docs/benchmarking.md#the-update-levers-at-16-tokens)."""
-    sync_free_update: bool = False
+    sync_free_update: bool = True
     """The PPO update without a host synchronisation per mini-batch: the adaptive learning rate follows the KL on
     the device (a tensor rate into Adam's fused step, so this implies ``fused_optimizer``) and the losses are summed
     there, read once at the end; rsl-rl's update waits for the device three times a mini-batch (the KL test, the
-    loss logs). The same update to float32 rounding of the rate (tests/test_sync_free_update.py); untimed on a
-    GPU, off until a timing shows a gain (docs/benchmarking.md#an-update-without-host-syncs)."""
+    loss logs). The same update to float32 rounding of the rate (tests/test_sync_free_update.py). On by default: the
+    update a sixth shorter at the GPU default (docs/benchmarking.md#the-defaults-on-an-h100); False is rsl-rl's
+    own update."""
     cuda_graph_act: bool | None = None
     """Replay the rollout's act step (actor forward and sampling, critic value, log-prob, distribution parameters,
     the recurrent state carried on) from one CUDA graph captured at the first step, instead of launching its

@@ -59,8 +59,9 @@ def test_sync_free_update_takes_rsl_rls_steps(policy, desired_kl, lr0, moves):
 
 def test_sync_free_update_reaches_the_algorithm_and_fuses_adam():
     cfg = TrainCfg()
-    assert cfg.ppo.sync_free_update is False  # off until a GPU timing shows a gain
-    cfg.ppo.sync_free_update = True
+    assert cfg.ppo.sync_free_update is True  # the default since its GPU timing
     assert to_rsl_rl(cfg, num_envs=8)["algorithm"]["sync_free_update"] is True
+    cfg.ppo.sync_free_update = False
+    assert to_rsl_rl(cfg, num_envs=8)["algorithm"]["sync_free_update"] is False
     ppo = _ppo("mamba", sync_free_update=True)
     assert ppo.optimizer.defaults.get("fused") is True

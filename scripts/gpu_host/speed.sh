@@ -3,13 +3,13 @@
 # a training iteration's time goes (every part synchronised, torch's profiler table), the levers side by side, and
 # optionally several runs on the card at once. Each step has its own time limit, so the command ends in time.
 # usage: bash scripts/gpu_host/speed.sh [TASK] [ENVS] [LEVERS] [CONCURRENT]   (run from the repository root)
-#   defaults: thin_obstacle 1024 default,tile_ep3,sync_update,dt10 ""
+#   defaults: thin_obstacle 1024 default,tile_ep3,synced_update,dt10 ""
 # MPS=1 also times the concurrent runs under CUDA MPS (where the host has nvidia-cuda-mps-control).
 # Output: $OUT/speed/{graphcheck,parts,levers,concurrent,concurrent_mps}.txt and the JSONs beside them.
 set -uo pipefail
 source "$(dirname "$0")/env.sh"
 task=${1:-thin_obstacle}; envs=${2:-1024}
-levers=${3:-default,tile_ep3,sync_update,dt10}
+levers=${3:-default,tile_ep3,synced_update,dt10}
 conc=${4:-}
 out=${OUT:-/tmp}/speed; mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.used,utilization.gpu --format=csv,noheader | tee "$out/gpu.txt"
