@@ -195,9 +195,10 @@ class LocoPPO(PPO):
         device inside the mini-batch loop: the adaptive schedule's rate lives in a float32 device tensor that every
         parameter group holds during the update (Adam's fused step reads it there), changed by ``torch.where`` on
         the mini-batch's mean KL (rsl-rl: a Python ``if`` on it), bounded in place by :meth:`bound_learning_rate`;
-        the losses are summed on the device. After the loop: one read of the sums and the rate, the float rate back
-        into the groups (checkpoints and the log see floats, as before). Same mini-batches, losses and steps as
-        rsl-rl's, the rate rounded to float32 (tests/test_sync_free_update.py)."""
+        the losses are summed on the device. After the loop the rate, the loss sums and the policy's std are read
+        back (the first read waits for the loop's work, the others find it done) and the float rate, clamped to its
+        bounds, goes back into the groups (checkpoints and the log see floats, as before; on an exception too). Same
+        mini-batches, losses and steps as rsl-rl's, the rate rounded to float32 (tests/test_sync_free_update.py)."""
         dev = self.device
         sums = torch.zeros(3, device=dev)  # value, surrogate, entropy
         lr = torch.tensor(float(self.learning_rate), device=dev, dtype=torch.float32)
@@ -259,7 +260,7 @@ class LocoPPO(PPO):
                 sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_loss.detach()]).float()
         finally:
             self._lr_tensor = None
-            self.learning_rate = float(lr)  # the loop's one read of the device, with the sums below
+            self.learning_rate = float(lr)  # the first read of the device: it waits for the mini-batch loop
             self.bound_learning_rate()  # float groups again, the bounds exact (a float32 3e-4 is above 3e-4)
         obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
