@@ -61,6 +61,8 @@ class LocoPPO(PPO):
     * ``sync_free_update``: :meth:`update` without a host synchronisation per mini-batch
       (:meth:`_update_without_host_sync`; implies ``fused_optimizer``); rsl-rl's update where RND or symmetry is
       on.
+    * the actor's ``state_reset_every`` (a recurrent TokenModel's; ``train.model.state_reset_every``):
+      :meth:`drop_state_on_schedule`.
     * ``cuda_graph_act``: :meth:`act` replays the act step from one CUDA graph
       (:class:`~loco_warp.act_graph.ActGraph`; True: eagerly through the same buffers on the CPU; None: on a CUDA
       device only); with ``torch.compile`` refused (True) or dropped (None) by :meth:`compile`.
@@ -80,6 +82,12 @@ class LocoPPO(PPO):
         self.noise_std_final, self.noise_std_iterations = float(noise_std_final), int(noise_std_iterations)
         self.noise_iteration = 0  # updates done; the runner sets it from a checkpoint's iteration on resume
         self.noise_std_restart = float(noise_std_restart)
+        steps, every = storage.num_transitions_per_env, int(getattr(actor, "state_reset_every", 0))
+        if every % steps:
+            raise ValueError(f"the actor's state_reset_every must be 0 or a multiple of the rollout length "
+                             f"({steps}), got {every}")
+        self.state_reset_every = every
+        """The actor's schedule of state drops [control steps] (0: none), read by :meth:`drop_state_on_schedule`."""
         self._noise_std_init = _learned_std(getattr(actor, "distribution", None))
         super().__init__(actor, critic, storage, **kwargs)
         self.sync_free_update = bool(sync_free_update)
@@ -97,11 +105,12 @@ class LocoPPO(PPO):
         """The act step's graph with ``cuda_graph_act`` (None: on CUDA), else None (rsl-rl's eager act)."""
 
     def act(self, obs: TensorDict) -> torch.Tensor:
-        """rsl-rl's ``act``; with ``cuda_graph_act`` computed by :attr:`act_graph`: the same transition (actions,
-        values, log-prob, distribution parameters, the hidden states that went into the step, the observations)
-        and the same recurrent states carried to the next step. The transition's tensors other than the actions
-        are the graph's buffers, valid until the next act (``process_env_step`` stores them before); the actions
-        returned are a copy, the env's to keep."""
+        """rsl-rl's ``act``, after :meth:`drop_state_on_schedule`; with ``cuda_graph_act`` computed by
+        :attr:`act_graph`: the same transition (actions, values, log-prob, distribution parameters, the hidden
+        states that went into the step, the observations) and the same recurrent states carried to the next step.
+        The transition's tensors other than the actions are the graph's buffers, valid until the next act
+        (``process_env_step`` stores them before); the actions returned are a copy, the env's to keep."""
+        self.drop_state_on_schedule()
         if self.act_graph is None:
             return super().act(obs)
         if self.actor is not self.act_graph.actor or self.critic is not self.act_graph.critic:
@@ -116,6 +125,21 @@ class LocoPPO(PPO):
         t.distribution_params = step.distribution_params
         t.observations = obs
         return t.actions
+
+    def drop_state_on_schedule(self) -> None:
+        """With the actor's ``state_reset_every`` K: at the first step of a rollout that starts a multiple of K
+        steps into the run (``noise_iteration`` updates of ``num_transitions_per_env`` steps each), reset the
+        actor's and the critic's carried state for every env, as evaluate.py's schedule does after every K steps.
+        The rollout's stored start states are then zeros, so the update replays the memory the rollout acted
+        with; nothing else changes."""
+        if not self.state_reset_every or self.storage.step != 0:
+            return
+        steps = self.noise_iteration * self.storage.num_transitions_per_env
+        if steps == 0 or steps % self.state_reset_every:
+            return
+        every_env = torch.ones(self.storage.num_envs, dtype=torch.bool, device=self.device)
+        self.actor.reset(every_env)
+        self.critic.reset(every_env)
 
     def compile(self, mode: str | None = None) -> None:
         """rsl-rl's ``compile``. With a mode, the act step's graph (it captures the eager modules) is dropped where

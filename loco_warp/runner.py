@@ -353,7 +353,9 @@ def restore_model(train_cfg, run_cfg: dict | None, path: str, keep: set[str] = f
     :func:`restore_camera` does for the camera: each of :data:`ARCHITECTURE_FIELDS` takes its value from the saved
     ``train.model``, with a note naming what changed. A field in ``keep`` (set on the command line,
     ``section_overrides(args, "model", "train")``) that differs from the saved value is refused with a one-line
-    :class:`UserError`: those weights do not fit it. Nothing happens without a saved model."""
+    :class:`UserError`: those weights do not fit it. ``state_reset_every`` (how long the policy remembers) is
+    taken from the saved model too, 0 where it lacks the field, unless ``keep`` names it. Nothing happens without
+    a saved model."""
     try:
         saved = saved_model(run_cfg or {})
     except ValueError as e:
@@ -371,6 +373,12 @@ def restore_model(train_cfg, run_cfg: dict | None, path: str, keep: set[str] = f
                             f"{current!r}: its weights do not fit; drop that --set to resume it")
         changed.append(f"{name} {value!r} (default: {current!r})")
         setattr(train_cfg.model, name, value)
+    # The memory the policy was trained with (a run saved before the field existed carried its state: 0), unless
+    # the command line sets another.
+    every = saved.state_reset_every
+    if "state_reset_every" not in keep and every != train_cfg.model.state_reset_every:
+        changed.append(f"state_reset_every {every!r} (default: {train_cfg.model.state_reset_every!r})")
+        train_cfg.model.state_reset_every = every
     if changed:
         print(f"note: the model of the run beside '{path}' replaces the defaults: {', '.join(changed)}")
 

@@ -89,6 +89,12 @@ class ModelCfg:
     """Run the depth CNN on channels-last (NHWC) images. None: on the CPU only (oneDNN is faster so,
     docs/design.md#cpu-only-choices); True also on CUDA (cuDNN's tensor-core convolutions prefer NHWC;
     docs/benchmarking.md#the-update-levers-at-16-tokens); False: never. The same convolutions, to rounding."""
+    state_reset_every: int = 0
+    """Drop a recurrent policy's carried state for every env every this many control steps [steps], on top of the
+    episode starts: in training at the start of every (``state_reset_every`` / ``num_steps_per_env``)-th rollout,
+    so a multiple of ``num_steps_per_env``, and on the same schedule in evaluate.py and play.py, so the policy
+    acts with at most this much memory wherever it runs. 0: never, the state is carried over the whole episode
+    (the paper's model). Ignored by policies without a state (docs/learning.md#a-bounded-memory)."""
     checkpoint_layers: bool = False
     """Recompute each Mamba layer in the backward instead of keeping its activations: less GPU memory, more
     time; ignored on the CPU."""
@@ -106,7 +112,7 @@ class ModelCfg:
 MODEL_ARGS: dict[str, str] = {
     **{name: name for name in ("d_model", "num_tokens", "proprio_hidden", "head_hidden", "num_layers", "d_state",
                                "d_conv", "expand", "num_heads", "activation", "checkpoint_layers",
-                               "proprio_normalization", "channels_last")},
+                               "proprio_normalization", "channels_last", "state_reset_every")},
     "scan_impl": "scan.impl", "scan_block": "scan.block", "scan_chunk": "scan.chunk",
     "scan_fast_math": "scan.experimental.fast_math", "scan_reduce": "scan.experimental.reduce",
     "scan_state_split": "scan.experimental.state_split", "scan_max_registers": "scan.experimental.max_registers",
@@ -138,8 +144,10 @@ def set_field(root: Any, path: str, value: Any) -> None:
 
 def model_cfg_from_dict(data: dict[str, Any]) -> ModelCfg:
     """A :class:`ModelCfg` from its :func:`~loco_warp.config.to_dict` form (a saved run's ``train.model``); fields
-    it lacks keep their defaults. ValueError for a key that names no field."""
+    it lacks keep their defaults, but ``state_reset_every``: 0, since a run saved before the field existed carried
+    its state. ValueError for a key that names no field."""
     model = ModelCfg()
+    model.state_reset_every = 0
 
     def visit(d: dict, prefix: str) -> None:
         for key, value in d.items():

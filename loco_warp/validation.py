@@ -363,6 +363,10 @@ def _check_model(train: TrainCfg) -> None:
     if backbone == "transformer" and m.d_model % m.num_heads:
         raise UserError(f"train.model.d_model must be a multiple of train.model.num_heads ({m.num_heads}) for "
                         f"--policy {train.policy}, got {m.d_model}")
+    if m.state_reset_every < 0 or m.state_reset_every % train.num_steps_per_env:
+        raise UserError(f"train.model.state_reset_every must be 0 or a multiple of train.num_steps_per_env "
+                        f"({train.num_steps_per_env}): the state is dropped at the start of a rollout, got "
+                        f"{m.state_reset_every}")
     if backbone == "mamba" and m.scan.impl == "fused" and m.d_state != N_STATE:
         raise UserError(f"train.model.scan.impl 'fused' needs train.model.d_state={N_STATE} (the width its kernels "
                         f"are compiled for), got {m.d_state}")

@@ -32,7 +32,7 @@ eval.md; ``--from_json`` builds the tables from eval.json files (or folders of t
 
 from __future__ import annotations
 
-from loco_warp.cli import make_parser, positive_int, run_main
+from loco_warp.cli import make_parser, non_negative_int, positive_int, run_main
 from loco_warp.commands.evaluate import run
 from loco_warp.evaluation import DEFAULT_RUNS, EPISODES_PER_RUN, PROTOCOLS
 
@@ -62,9 +62,10 @@ def main() -> None:
     p.add_argument("--noise_scale", type=float, default=None, metavar="S",
                    help="with sampled actions, multiply the policy's action-noise std by S (0 < S; implies "
                         "--stochastic): how much of the gait rides on the noise")
-    p.add_argument("--state_reset_every", type=positive_int, default=None, metavar="K",
+    p.add_argument("--state_reset_every", type=non_negative_int, default=None, metavar="K",
                    help="drop a recurrent policy's carried state for every env after every K steps (on top of the "
-                        "episode ends): what its long memory is worth")
+                        "episode ends), 0: never; default: the schedule it was trained with "
+                        "(train.model.state_reset_every)")
     p.add_argument("--trace", action="store_true",
                    help="also report the episodes' time course per 100 steps: running share, heading error, forward "
                         "speed, distance, obstacle contact")

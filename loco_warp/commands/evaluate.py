@@ -129,10 +129,14 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
 
         torch.manual_seed(env_cfg.seed)  # the action samples, reproducible per run
         policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
-    if args.state_reset_every:
-        if not getattr(trained.runner.alg.actor, "is_recurrent", False):
-            raise UserError(f"--state_reset_every: {path} is a {train_cfg.policy} policy, which carries no state")
-        policy = StateResets(policy, args.state_reset_every, env.num_envs, env.device)
+    recurrent = getattr(trained.runner.alg.actor, "is_recurrent", False)
+    if args.state_reset_every and not recurrent:
+        raise UserError(f"--state_reset_every: {path} is a {train_cfg.policy} policy, which carries no state")
+    # The flag's schedule, else the one the policy was trained with (train.model.state_reset_every; 0: none).
+    every = (train_cfg.model.state_reset_every if args.state_reset_every is None else args.state_reset_every) \
+        if recurrent else 0
+    if every:
+        policy = StateResets(policy, every, env.num_envs, env.device)
     train_preset = ((trained.run_cfg or {}).get("env") or {}).get("reward_preset")
     if train_preset and train_preset != env_cfg.reward_preset:
         print(f"note: {path} was trained with reward preset '{train_preset}'; its returns here are under "
@@ -152,7 +156,8 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
         "task": spec.name, "policy": train_cfg.policy, "train_task": src["train_task"],
         "train_seed": src["train_seed"],
         "run": f"{run}/{os.path.basename(path)}", "checkpoint": os.path.abspath(path),
-        "iteration": trained.ckpt.get("iter"), "episodes": args.episodes, "reward_preset": env_cfg.reward_preset,
+        "iteration": trained.ckpt.get("iter"), "state_reset_every": every, "episodes": args.episodes,
+        "reward_preset": env_cfg.reward_preset,
         "train_reward_preset": train_preset, "num_envs": env.num_envs,
         "control_dt": env.control_dt, "max_episode_length": env.max_episode_length,
         "seconds": round(seconds, 2), "summary": summarize(per_episode, env.control_dt),
@@ -168,6 +173,15 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
     return entry, env_cfg.seed
 
 
+def _state_resets(args, runs: list[dict]) -> int | None:
+    """The report's ``state_reset_every``: ``--state_reset_every``, else the runs' own schedule where they share
+    one (None where they differ; each run records its own)."""
+    if args.state_reset_every is not None:
+        return args.state_reset_every
+    own = {r.get("state_reset_every", 0) for r in runs}
+    return own.pop() if len(own) == 1 else None
+
+
 def _report(args, runs: list[dict], seed: int | None) -> dict:
     """The eval.json report: its ``meta``, the ``runs`` and, per (task, policy, training task), the
     ``aggregate`` over runs; with ``--protocol paper`` the ``protocol`` section."""
@@ -181,7 +195,7 @@ def _report(args, runs: list[dict], seed: int | None) -> dict:
             "overrides": args.set, "command": sys.argv, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "policy_output": ("deterministic" if not args.stochastic else "stochastic" if not args.noise_scale
                               else f"stochastic, noise x{args.noise_scale:g}"),
-            "state_reset_every": args.state_reset_every,
+            "state_reset_every": _state_resets(args, runs),
             "std": "population (ddof=0): over episodes per run, over runs' means",
             "episode_selection": "per-env quotas of consecutive episodes from the env's start, every one complete",
             "metrics": METRICS,

@@ -54,8 +54,13 @@ def run(args) -> None:
 
         torch.manual_seed(trained.env_cfg.seed)  # the action samples, reproducible
         policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
+    every = trained.train_cfg.model.state_reset_every
+    if every and getattr(trained.runner.alg.actor, "is_recurrent", False):  # the memory it was trained with
+        from ..evaluation import StateResets
+
+        policy = StateResets(policy, every, env.num_envs, env.device)
     print(f"playing {trained.path} on task {trained.spec.name} ({env.num_envs} envs, policy "
-          f"{trained.train_cfg.policy})")
+          f"{trained.train_cfg.policy}{f', its state dropped every {every} steps' if every else ''})")
     if args.record:
         from ..snapshot import write_snapshots
 

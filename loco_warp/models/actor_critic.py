@@ -13,7 +13,10 @@ tanh-squashed Gaussian over actions; critic: a value)::
     pool        = [prop-token output ; mean of vision-token outputs] -> MLP(256, 256) -> out
 
 The Mamba variant is recurrent (``is_recurrent = True``): its state is ``(ssm [L, N, E*16], conv [L, N, E*3])``,
-carried across control steps, zeroed at episode starts, and never modified in place.
+carried across control steps, zeroed at episode starts, and never modified in place. With
+``state_reset_every`` K > 0 the trainer and the evaluation also drop it for every env every K control steps
+(:meth:`~loco_warp.algorithms.LocoPPO.drop_state_on_schedule`, :class:`~loco_warp.evaluation.StateResets`): the
+model then remembers at most K steps.
 """
 
 from __future__ import annotations
@@ -123,6 +126,7 @@ class TokenModel(nn.Module):
         activation: str = "elu",
         proprio_normalization: bool = False,
         channels_last: bool | None = None,
+        state_reset_every: int = 0,
         distribution_cfg: dict | None = None,
     ) -> None:
         super().__init__()
@@ -135,6 +139,11 @@ class TokenModel(nn.Module):
         self.proprio_key, self.depth_key = select_groups(obs, obs_groups[obs_set], use_proprio, use_depth)
         self.backbone_type = backbone
         self.is_recurrent = backbone == "mamba"
+        if not isinstance(state_reset_every, int) or state_reset_every < 0:
+            raise ValueError(f"state_reset_every must be an integer >= 0, got {state_reset_every!r}")
+        self.state_reset_every = state_reset_every if self.is_recurrent else 0
+        """Control steps after which whoever rolls the model out drops its carried state for every env, on top
+        of the episode starts (0: never; always 0 without a state)."""
         self.checkpoint_layers = checkpoint_layers
         self.mixed_precision = mixed_precision
         """Run the trunk under bf16 autocast (matmuls and convs in bf16; layer norms, the scan, the recurrent
