@@ -244,6 +244,17 @@ class StateResets:
         self.policy.reset(dones)
 
 
+def with_state_resets(policy, actor, num_envs: int, device, every: int | None = None):
+    """``policy`` with the carried state of ``actor`` (the policy's model) dropped every ``every`` steps
+    (:class:`StateResets`; None: the model's own ``state_reset_every``, the schedule it was trained with; 0:
+    never): ``policy`` itself where that is 0 or the model carries no state."""
+    if every is None:
+        every = getattr(actor, "state_reset_every", 0)
+    if not every or not getattr(actor, "is_recurrent", False):
+        return policy
+    return StateResets(policy, every, num_envs, device)
+
+
 def run_episodes(env, policy: Callable, episodes: int, progress: Callable[[int, int, int], None] | None = None,
                  progress_every: int = 100, trace: StepTrace | None = None) -> dict[str, np.ndarray]:
     """Roll ``policy`` (obs -> actions; its ``reset(dones)`` is called after every step) in a freshly built

@@ -112,3 +112,24 @@ def test_evaluation_report_names_the_schedule_the_runs_used():
     assert _state_resets(args, [{"state_reset_every": 96}, {"state_reset_every": 96}]) == 96
     assert _state_resets(args, [{"state_reset_every": 96}, {"state_reset_every": 0}]) is None
     assert _state_resets(argparse.Namespace(state_reset_every=0), [{"state_reset_every": 96}]) == 0
+
+
+def test_a_rollout_outside_training_keeps_the_models_schedule():
+    """evaluate.py and play.py wrap the policy in the schedule its model was trained with; the flag's value (0:
+    carried) replaces it; a model without a state is left alone."""
+    from types import SimpleNamespace
+
+    from loco_warp.evaluation import StateResets, with_state_resets
+
+    def policy(obs):
+        return obs
+
+    mamba = SimpleNamespace(is_recurrent=True, state_reset_every=96)
+    wrapped = with_state_resets(policy, mamba, 4, "cpu")
+    assert isinstance(wrapped, StateResets) and wrapped.every == 96 and wrapped.policy is policy
+    assert with_state_resets(policy, mamba, 4, "cpu", every=24).every == 24
+    assert with_state_resets(policy, mamba, 4, "cpu", every=0) is policy
+    assert with_state_resets(policy, SimpleNamespace(is_recurrent=True, state_reset_every=0), 4, "cpu") is policy
+    assert with_state_resets(policy, SimpleNamespace(is_recurrent=False, state_reset_every=96), 4, "cpu") is policy
+    ppo = _ppo(3, 4, state_reset_every=48)
+    assert ppo.actor.state_reset_every == 48 and ppo.state_reset_every == 48

@@ -26,6 +26,7 @@ from ..evaluation import (
     protocol_report,
     run_episodes,
     summarize,
+    with_state_resets,
 )
 from ..runner import build_configs, check_obs_compatible, find_trained_policy, load_trained_policy, make_env
 from ..tables import TABLE_TASKS, TRAIN_TASK, load_reports, paper_tables, tables_markdown
@@ -129,14 +130,11 @@ def _evaluate(args, task: str, src: dict) -> tuple[dict, int]:
 
         torch.manual_seed(env_cfg.seed)  # the action samples, reproducible per run
         policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
-    recurrent = getattr(trained.runner.alg.actor, "is_recurrent", False)
-    if args.state_reset_every and not recurrent:
+    actor = trained.runner.alg.actor
+    if args.state_reset_every and not getattr(actor, "is_recurrent", False):
         raise UserError(f"--state_reset_every: {path} is a {train_cfg.policy} policy, which carries no state")
-    # The flag's schedule, else the one the policy was trained with (train.model.state_reset_every; 0: none).
-    every = (train_cfg.model.state_reset_every if args.state_reset_every is None else args.state_reset_every) \
-        if recurrent else 0
-    if every:
-        policy = StateResets(policy, every, env.num_envs, env.device)
+    policy = with_state_resets(policy, actor, env.num_envs, env.device, args.state_reset_every)
+    every = policy.every if isinstance(policy, StateResets) else 0
     train_preset = ((trained.run_cfg or {}).get("env") or {}).get("reward_preset")
     if train_preset and train_preset != env_cfg.reward_preset:
         print(f"note: {path} was trained with reward preset '{train_preset}'; its returns here are under "

@@ -9,6 +9,7 @@ import torch
 
 from ..checkpoints import resolve_checkpoint, run_config_of
 from ..errors import UserError
+from ..evaluation import StateResets, StochasticPolicy, with_state_resets
 from ..runner import load_trained_policy
 from ..video import UsdRecorder, VideoRecorder, check_usd_path, video_format
 
@@ -50,15 +51,10 @@ def run(args) -> None:
     env = trained.env
     policy = trained.runner.get_inference_policy(env.device)
     if args.stochastic or args.noise_scale is not None:
-        from ..evaluation import StochasticPolicy
-
         torch.manual_seed(trained.env_cfg.seed)  # the action samples, reproducible
         policy = StochasticPolicy(policy, noise_scale=args.noise_scale or 1.0)
-    every = trained.train_cfg.model.state_reset_every
-    if every and getattr(trained.runner.alg.actor, "is_recurrent", False):  # the memory it was trained with
-        from ..evaluation import StateResets
-
-        policy = StateResets(policy, every, env.num_envs, env.device)
+    policy = with_state_resets(policy, trained.runner.alg.actor, env.num_envs, env.device)  # its trained memory
+    every = policy.every if isinstance(policy, StateResets) else 0
     print(f"playing {trained.path} on task {trained.spec.name} ({env.num_envs} envs, policy "
           f"{trained.train_cfg.policy}{f', its state dropped every {every} steps' if every else ''})")
     if args.record:
