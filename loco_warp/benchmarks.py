@@ -45,6 +45,11 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "nhwc": ("train.model.channels_last=True",),
     "fused_adam": ("train.ppo.fused_optimizer=True",),
     "synced_update": ("train.ppo.sync_free_update=False",),
+    "render_pixel": ("env.camera.render_order=pixel",),
+    "render_view": ("env.camera.render_order=view",),
+    "render_tiled": ("env.camera.render_order=tiled",),
+    "rays_unbounded": ("env.camera.ray_range=1000.0",),
+    "newton_render": ("env.camera.render_order=pixel", "env.camera.ray_range=1000.0"),
     "update_fast": ("train.cudnn_benchmark=True", "train.model.channels_last=True", "train.ppo.fused_optimizer=True"),
 }
 """Preset levers of ``--compare``: name -> ``--set``-style overrides (``env.*``, ``train.*`` or ``bench.*``
@@ -69,7 +74,10 @@ control step, the default before 16 (the reverse lever); ``cudnn_bench``: cuDNN'
 ``nhwc``: the depth CNN on channels-last images on CUDA too; ``fused_adam``: Adam's fused step;
 ``synced_update``: rsl-rl's own PPO update, which waits for the device three times a mini-batch, instead of the
 default one without a host sync (the reverse lever, docs/benchmarking.md#an-update-without-host-syncs);
-``update_fast``: ``cudnn_bench``, ``nhwc`` and ``fused_adam`` together."""
+``update_fast``: ``cudnn_bench``, ``nhwc`` and ``fused_adam`` together; ``render_pixel``, ``render_view``,
+``render_tiled``: the depth render's traversal order (``CameraCfg.render_order``, the same images in any);
+``rays_unbounded``: rays of Newton's 1000 m instead of the camera's range (``CameraCfg.ray_range``, the same
+observation); ``newton_render``: Newton's render defaults, both (docs/benchmarking.md#the-depth-render)."""
 
 CUDA_ONLY: dict[str, str] = {
     "train.model.scan.experimental.fast_math": "CUDA fast math of the Warp scan kernels",

@@ -97,6 +97,33 @@ def camera_rays(robot: RobotCfg, cc: CameraCfg, device) -> wp.array:
         horizontal_aperture=2.0 * math.tan(0.5 * math.radians(cc.hfov_deg)), device=device)
 
 
+RENDER_ORDERS = {"pixel": SensorCamera.RenderOrder.PIXEL_PRIORITY, "view": SensorCamera.RenderOrder.VIEW_PRIORITY,
+                 "tiled": SensorCamera.RenderOrder.TILED}
+"""``CameraCfg.render_order`` names of Newton's render traversal orders."""
+
+
+def ray_range(rays: wp.array, max_range: float) -> float:
+    """Longest ray [m] that reaches every forward depth up to ``max_range`` along ``rays`` (camera-space origins and
+    unit directions ``[H, W, S, 2]``, looking along -z): ``max_range`` over the smallest forward cosine, plus a
+    relative 1e-4 against rounding in the renderer."""
+    d = rays.numpy()[..., 1, :].reshape(-1, 3)
+    cos = -d[:, 2] / np.linalg.norm(d, axis=1)
+    if cos.min() <= 0.0:
+        raise ValueError("camera rays at or behind the image plane have no bounded range")
+    return float(max_range / cos.min() * (1.0 + 1e-4))
+
+
+def render_config(cc: CameraCfg, rays: wp.array) -> SensorCamera.RenderConfig:
+    """Newton's render settings for ``cc``: its traversal order and ray range (``CameraCfg.render_order``,
+    ``CameraCfg.ray_range``, None: :func:`ray_range` of ``rays``)."""
+    if cc.render_order not in RENDER_ORDERS:
+        raise ValueError(f"camera.render_order must be one of {', '.join(RENDER_ORDERS)}, got {cc.render_order!r}")
+    far = ray_range(rays, cc.max_range) if cc.ray_range is None else float(cc.ray_range)
+    if not far > 0.0:
+        raise ValueError(f"camera.ray_range must be > 0, got {cc.ray_range!r}")
+    return SensorCamera.RenderConfig(render_order=RENDER_ORDERS[cc.render_order], max_distance=far)
+
+
 class Simulation:
     """Builds and steps the batched Newton model; owns the camera and the contact sensor.
 
@@ -291,8 +318,10 @@ class Simulation:
         cc = cfg.camera
         self.camera = None
         if cc.enabled:
-            self.camera = SensorCamera(model, load_textures=False)
             self.camera_rays = camera_rays(robot, cc, device)
+            self.render_config = render_config(cc, self.camera_rays)
+            """Newton's render settings of the depth camera (:func:`render_config`)."""
+            self.camera = SensorCamera(model, load_textures=False, default_render_config=self.render_config)
             self._depth_wp = self.camera.allocate_image_depth_forward(n, cc.width, cc.height)
             self._clear = SensorCamera.ClearData(clear_depth=cc.max_range)
             self._cam_xf = wp.empty(n, dtype=wp.transformf, device=device)
@@ -345,7 +374,8 @@ class Simulation:
         )
         self.model.bvh_refit_shapes(self.state_0)
         self.camera.update(
-            self.state_0, self._cam_xf, self.camera_rays, forward_depth_image=self._depth_wp, clear_data=self._clear
+            self.state_0, self._cam_xf, self.camera_rays, forward_depth_image=self._depth_wp, clear_data=self._clear,
+            render_config=self.render_config,
         )
         return self.depth
 
