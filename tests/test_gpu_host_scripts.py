@@ -149,3 +149,20 @@ def test_stop_refuses_an_unknown_run(tmp_path: Path):
                          "PATH": "/usr/bin:/bin"}, capture_output=True, text=True)
     assert out.returncode != 0
     assert "no run nope" in out.stderr
+
+
+def test_rendertime_checks_every_variant_on_the_cpu():
+    """rendertime.py renders the same poses under every variant and says PASS for each (they trace the same rays)."""
+    import json
+    import sys
+
+    from conftest import ROOT
+
+    r = subprocess.run([sys.executable, "scripts/gpu_host/rendertime.py", "--device", "cpu", "--num_envs", "2",
+                        "--calls", "1", "--warm_steps", "2", "--variants", "pixel_unbounded,pixel,view,tiled_block128"],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = json.loads(r.stdout.strip().splitlines()[-1])["variants"]
+    assert list(rows) == ["pixel_unbounded", "pixel", "view", "tiled_block128"]
+    assert all(v["ok"] for v in rows.values()) and rows["tiled_block128"]["block_dim"] == 128
+    assert rows["pixel_unbounded"]["ray_range"] == 1000.0 and rows["view"]["ray_range"] < 15.0
