@@ -75,7 +75,8 @@ control step, the default before 16 (the reverse lever); ``cudnn_bench``: cuDNN'
 ``synced_update``: rsl-rl's own PPO update, which waits for the device three times a mini-batch, instead of the
 default one without a host sync (the reverse lever, docs/benchmarking.md#an-update-without-host-syncs);
 ``update_fast``: ``cudnn_bench``, ``nhwc`` and ``fused_adam`` together; ``render_pixel``, ``render_view``,
-``render_tiled``: the depth render's traversal order (``CameraCfg.render_order``, the same images in any);
+``render_tiled``: the depth render's traversal order (``CameraCfg.render_order``, the same images in any; ``tiled``
+is the default, ``render_pixel`` the reverse lever);
 ``rays_unbounded``: rays of Newton's 1000 m instead of the camera's range (``CameraCfg.ray_range``, the same
 observation); ``newton_render``: Newton's render defaults, both (docs/benchmarking.md#the-depth-render)."""
 

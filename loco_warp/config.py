@@ -69,11 +69,11 @@ class CameraCfg:
     """Minimum number of pixels per frame set to max range (the paper's perturbation)."""
     salt_max: int = 30
     """Maximum number of pixels per frame set to max range (inclusive)."""
-    render_order: str = "pixel"
-    """How the renderer's threads walk the pixels: "pixel" (Newton's default: a warp of 32 threads traces one pixel
-    of 32 views, i.e. 32 worlds' boxes), "view" (neighbouring pixels of one view, whose rays cross the same boxes)
-    or "tiled" (16 x 8 pixel tiles of one view). The same rays and depths in any order
-    (docs/benchmarking.md#the-depth-render)."""
+    render_order: str = "tiled"
+    """How the renderer's threads walk the pixels: "tiled" (16 x 8 pixel tiles of one view), "view" (neighbouring
+    pixels of one view, whose rays cross the same boxes) or "pixel" (Newton's default: a warp of 32 threads traces
+    one pixel of 32 views, i.e. 32 worlds' boxes). The same rays and depths in any order; "tiled" because it renders
+    fastest on an H100 (docs/benchmarking.md#the-depth-render)."""
     ray_range: float | None = None
     """Longest ray traced [m]. None: the shortest that still sees every forward depth up to ``max_range`` (max range
     over the smallest forward cosine of the pixel rays); the observation is the same as with an unbounded ray, since
