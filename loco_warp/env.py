@@ -40,6 +40,7 @@ from .math_utils import quat_rotate, quat_rotate_inverse, quat_yaw, yaw_quat
 from .observations import ObservationManager, observation_groups
 from .robot import RobotCfg
 from .sim import SOLVER_LIMIT_BITS, Simulation
+from .step_graph import StepGraph
 
 MET_OBSTACLE_MARGIN = 0.3
 """An episode met an obstacle when its progress came this close to the nearest obstacle's front face [m]."""
@@ -159,7 +160,19 @@ class LocoEnv(VecEnv):
         self.extras: dict = {"log": {}}
         self.faults = FaultInjector(cfg.faults, n, dev, self.gen)  # off unless env.faults.* is set
         self.observation_manager = ObservationManager(self, self.observation_groups)
+        self.rew_buf = torch.zeros(n, device=dev)
+        """``[N]`` rewards of the last step."""
+        self.reset_buf = self._no_env.clone()
+        """``[N]`` bool: the episodes that ended at the last step (terminated or timed out)."""
+        self.bad_buf = self._no_env.clone()
+        """``[N]`` bool: the envs whose state was unusable at the last step (:meth:`_check_state`)."""
+        self._actions_in = torch.zeros(n, self.num_actions, device=dev)  # the step's actions, as given
+        self.step_graph = None
+        """The step through CUDA graphs (``EnvCfg.cuda_graph_step``, :class:`~loco_warp.step_graph.StepGraph`), or
+        None: the eager step."""
         self.restart_all_episodes()
+        if cfg.cuda_graph_step:
+            self.step_graph = StepGraph(self)
 
     def restart_all_episodes(self) -> None:
         """A fresh episode in every env (what `_reset_envs` does to a done env) and new observations, e.g. after
@@ -172,19 +185,49 @@ class LocoEnv(VecEnv):
     def get_observations(self) -> TensorDict:
         return self._obs
 
+    STEP_PHASES: tuple[tuple[str, bool], ...] = (
+        ("act", True), ("interval", False), ("outcome", True), ("curricula", False), ("reset_state", True),
+        ("reset_events", False), ("finish", True),
+    )
+    """The control step as phases ``(name, graphed)``, run in order by ``_phase_<name>`` (the sync-free step; the
+    CPU's synced step runs the same methods): with ``EnvCfg.cuda_graph_step`` the graphed ones are replayed from
+    CUDA graphs, the others run as Python (:mod:`loco_warp.step_graph`). A graphed phase changes no host state."""
+
     def step(self, actions: torch.Tensor):
         if actions.shape != (self.num_envs, self.num_actions):
             raise ValueError(f"actions must have shape {(self.num_envs, self.num_actions)}, got {tuple(actions.shape)}")
-        actions = torch.nan_to_num(actions.to(self.device, torch.float32), 0.0).clamp(-1.0, 1.0)
+        if self.step_graph is not None:
+            return self.step_graph(actions)
+        self._actions_in = actions
+        self._phase_act()
+        self._phase_interval()
+        self._outcome()
+        if self.sync_free_resets or bool(self.reset_buf.any()):  # the CPU default's host sync (sync_free_resets)
+            self._log_episodes(self.reset_buf, self.bad_buf)
+            self._reset_envs(self.reset_buf)
+        self._obs = self._compute_observations()
+        return self._obs, self.rew_buf, self.reset_buf, self.extras
+
+    def _phase_act(self) -> None:
+        """The actions into joint targets, the physics substeps."""
+        actions = torch.nan_to_num(self._actions_in.to(self.device, torch.float32), 0.0).clamp(-1.0, 1.0)
         self.actions, self.sim.target_q[:, 7:] = self.action_map(actions)
         self.sim.step()
         self.episode_length_buf += 1
+
+    def _phase_interval(self) -> bool:
+        """The step counter, the interval events (e.g. moving obstacles), the injected faults; False where there is
+        nothing but the counter (no tensor changed)."""
         self.common_step_counter += 1
-        for event in self._interval_events:  # e.g. moving obstacles
+        for event in self._interval_events:
             if self.common_step_counter % event.interval_steps == 0:
                 event.func(self, self._all_envs, **event.params)
         self.faults.inject_state(self.sim)  # after the physics step, as a real fault would appear
+        return bool(self._interval_events) or self.faults.active
 
+    def _outcome(self) -> None:
+        """State check, contact bookkeeping, terminations, rewards: ``bad_buf``, ``rew_buf``, ``reset_buf`` and
+        ``extras`` (time-outs) of the step."""
         bad = self._check_state()
         self.nan_resets_total += bad.sum()
         self._update_contacts()
@@ -192,14 +235,27 @@ class LocoEnv(VecEnv):
         terminated, truncated = self._check_terminations(bad)
         rewards = self._compute_rewards(bad)
         self.episode_return += rewards
-        dones = terminated | truncated
-
+        self.bad_buf, self.rew_buf, self.reset_buf = bad, rewards, terminated | truncated
         self.extras = {"time_outs": truncated, "log": {}}
-        if self.sync_free_resets or bool(dones.any()):  # the host sync of the CPU default (EnvCfg.sync_free_resets)
-            self._log_episodes(dones, bad)
-            self._reset_envs(dones)
+
+    def _phase_outcome(self) -> None:
+        """:meth:`_outcome` and the episode log of the done envs (the sync-free step logs at every step)."""
+        self._outcome()
+        self._log_episodes(self.reset_buf, self.bad_buf)
+
+    def _phase_curricula(self) -> None:
+        self._update_curricula(self.reset_buf)
+
+    def _phase_reset_state(self) -> None:
+        self._reset_state(self.reset_buf)
+
+    def _phase_reset_events(self) -> None:
+        self._run_reset_events(self.reset_buf)
+
+    def _phase_finish(self) -> None:
+        """The reset's bookkeeping of the done envs, then the observations."""
+        self._reset_tail(self.reset_buf)
         self._obs = self._compute_observations()
-        return self._obs, rewards, dones, self.extras
 
     # ------------------------------------------------------------------------------------------
     # State helpers (all [N, ...])
@@ -415,9 +471,17 @@ class LocoEnv(VecEnv):
             term.func(self, mask, **term.params)
 
     def _reset_envs(self, mask: torch.Tensor) -> None:
-        """Reset the envs in ``mask [N]`` (bool); every other env is left untouched."""
-        n, dev, g = self.num_envs, self.device, self.gen
+        """Reset the envs in ``mask [N]`` (bool); every other env is left untouched: curricula, the new episode's
+        state, the reset events, the bookkeeping."""
         self._update_curricula(mask)
+        self._reset_state(mask)
+        self._run_reset_events(mask)
+        self._reset_tail(mask)
+
+    def _reset_state(self, mask: torch.Tensor) -> None:
+        """Tile, origin, spawn pose and joint state of the envs in ``mask``, their solver buffers cleared and their
+        body poses brought up to date."""
+        n, dev, g = self.num_envs, self.device, self.gen
         if not self.terrain.flat:
             col = torch.randint(0, self.terrain.num_cols, (n,), device=dev, generator=g)
             self.tile_col = torch.where(mask, col, self.tile_col)
@@ -449,12 +513,17 @@ class LocoEnv(VecEnv):
         newton.eval_fk(self.sim.model, self.sim.state_0.joint_q, self.sim.state_0.joint_qd, self.sim.state_0,
                        mask=self._fk_mask)
 
+    def _run_reset_events(self, mask: torch.Tensor) -> None:
+        """The reset events for the envs in ``mask``, then one solver notification if they changed shapes."""
         for event in self._reset_events:
             event.func(self, mask, **event.params)
         if self.shapes_changed:
             self.sim.notify_shapes()
             self.shapes_changed = False
 
+    def _reset_tail(self, mask: torch.Tensor) -> None:
+        """The episode's bookkeeping of the envs in ``mask`` starts anew (sums, counters, last action, histories)."""
+        m = mask[:, None]
         zero = torch.zeros_like(self.episode_return)
         self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
         self.episode_return = torch.where(mask, zero, self.episode_return)

@@ -356,8 +356,10 @@ class Simulation:
             self.state_0.assign(self.state_1)
 
     def step(self) -> None:
-        """Advance one control step (``substeps`` physics steps) and refresh contact forces."""
-        if self.graph is not None:
+        """Advance one control step (``substeps`` physics steps) and refresh contact forces. Inside a capture of
+        the env step (:mod:`loco_warp.step_graph`) the substeps are launched one by one into it: a Warp graph
+        cannot be launched into a capturing stream."""
+        if self.graph is not None and not wp.get_device(self.device).is_capturing:
             wp.capture_launch(self.graph)
         else:
             self._step_physics()

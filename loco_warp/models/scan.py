@@ -595,17 +595,21 @@ class WarpCapture:
     so Warp keeps the modules the captured launches use loaded (a module rebuilt later, e.g. by new kernels or
     options, does not unload them) for as long as the Warp graph lives; the launches use one Warp stream for
     ``torch_stream``, made here (make this object before the capture begins). After the block, ``graph`` is that
-    Warp graph: keep it as long as the torch graph."""
+    Warp graph: keep it as long as the torch graph. ``mode`` is the capture mode the torch capture was opened with
+    (``torch.cuda.graph``'s ``capture_error_mode``: "global", its default, or "thread_local")."""
 
-    def __init__(self, torch_stream: torch.cuda.Stream):
+    def __init__(self, torch_stream: torch.cuda.Stream, mode: str = "global"):
+        if mode not in ("global", "thread_local"):
+            raise ValueError(f"WarpCapture: mode must be 'global' or 'thread_local', got {mode!r}")
         wp.init()
         self.torch_stream = torch_stream
         self.stream = wp.stream_from_torch(torch_stream)  # registers the stream with Warp, outside the capture
+        self.mode = mode
         self.graph = None
 
     def __enter__(self) -> WarpCapture:
-        mode = ({"capture_mode": wp.CaptureMode.GLOBAL}  # torch.cuda.graph's default capture mode
-                if "capture_mode" in inspect.signature(wp.capture_begin).parameters else {})
+        kind = wp.CaptureMode.GLOBAL if self.mode == "global" else wp.CaptureMode.THREAD_LOCAL
+        mode = ({"capture_mode": kind} if "capture_mode" in inspect.signature(wp.capture_begin).parameters else {})
         wp.capture_begin(stream=self.stream, external=True, **mode)
         _CAPTURE_STREAMS[self.torch_stream.cuda_stream] = self.stream
         return self
