@@ -34,6 +34,8 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "split4": ("train.model.scan.experimental.state_split=4",),
     "sim_eager": ("env.sim.use_graph=False",),
     "synced_resets": ("env.sync_free_resets=False",),
+    "graph_step": ("env.cuda_graph_step=True",),
+    "eager_step": ("env.cuda_graph_step=False",),
     "solver5": ("env.sim.iterations=5", "env.sim.ls_iterations=5"),
     "dt10": ("env.sim.dt=0.01", "env.sim.substeps=4", "env.obstacles.contact_timeconst=0.02"),
     "tile": ("train.model.scan.experimental.reduce=tile",),
@@ -60,7 +62,9 @@ reverse lever, Warp's tile reduction); ``eager_act``: rsl-rl's eager act step in
 (the reverse lever on CUDA); ``graph_act``: the act step through the graph's buffers on any device (on the CPU the same
 step runs eagerly through them, with nothing to gain); ``sim_eager``: the physics substeps launched eagerly instead of
 replayed as a captured graph (the reverse lever); ``synced_resets``: the env step's reset path only after a host sync
-that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``solver5``: MuJoCo's solver capped
+that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``graph_step``, ``eager_step``: the
+env step's graphed phases replayed from CUDA graphs, or not (``EnvCfg.cuda_graph_step``,
+docs/benchmarking.md#the-env-step-as-cuda-graphs); ``solver5``: MuJoCo's solver capped
 at 5 Newton and 5 line-search iterations instead of 10 (on CUDA it stops early where every world has converged), for
 where the physics substeps are latency-bound (docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the
 contacts' accuracy, so a faster row is a candidate for a learning curve, not a default; ``dt10``: ``thin_obstacle``'s 40

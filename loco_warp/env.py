@@ -179,10 +179,14 @@ class LocoEnv(VecEnv):
         the curriculum was changed from outside (:func:`loco_warp.checkpoints.restore_curriculum`)."""
         self._reset_envs(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         self._obs = self._compute_observations()
+        if self.step_graph is not None:
+            self.step_graph.new_observations()
 
     # ------------------------------------------------------------------------------------------
     # VecEnv API
     def get_observations(self) -> TensorDict:
+        if self.step_graph is not None:  # its buffers change at every step: what the last step returned
+            return self.step_graph.observations()
         return self._obs
 
     STEP_PHASES: tuple[tuple[str, bool], ...] = (

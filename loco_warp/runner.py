@@ -35,6 +35,7 @@ def build_configs(args, play: bool = False):
         train_cfg.policy = args.policy
     if play:  # evaluate.py and play.py read the episode ends on the host at every step anyway (their counts)
         env_cfg.sync_free_resets = False
+        env_cfg.cuda_graph_step = False  # the synced step has no graph
     if getattr(args, "max_iterations", None) is not None:
         train_cfg.max_iterations = args.max_iterations
     if getattr(args, "max_minutes", None) is not None:

@@ -378,6 +378,7 @@ class StepGraph:
         self.tree: StateTree | None = None
         self._warp_graphs: list = []  # Warp's records of the captures: keep the modules they launch loaded
         self._key = None
+        self._last_obs = None
         self._pool = None
         self._stream = None
         with torch.inference_mode(False):
@@ -439,7 +440,19 @@ class StepGraph:
             if k not in stack and isinstance(v, torch.Tensor):
                 log[k] = v.clone()
         extras["log"] = log
-        return env._obs.clone(), env.rew_buf.clone(), env.reset_buf.clone(), extras
+        self._last_obs = env._obs.clone()
+        return self._last_obs, env.rew_buf.clone(), env.reset_buf.clone(), extras
+
+    def new_observations(self) -> None:
+        """The env computed observations outside a step (a restart): :meth:`observations` copies them anew."""
+        self._last_obs = None
+
+    def observations(self):
+        """The observations the last step returned (a copy of the env's buffer; before the first step, a copy of
+        the buffer then)."""
+        if self._last_obs is None:
+            self._last_obs = self.env._obs.clone()
+        return self._last_obs
 
     # --- capture --------------------------------------------------------------------------------------
     def _drop_graphs(self) -> None:

@@ -171,6 +171,7 @@ def count_ops(env_cfg, train_cfg) -> None:
     tables and one JSON line."""
     from ..op_count import format_op_counts, rollout_op_counts, step_op_counts
 
+    env_cfg.cuda_graph_step = False  # the ops the eager step launches (a replayed graph launches none)
     env = make_env(env_cfg)
     counts = step_op_counts(env)
     print(f"\n{env_cfg.task} | {env.num_envs} envs | {env.device} | top-level torch ops of one env step")
@@ -198,6 +199,7 @@ def time_parts(env_cfg, train_cfg, args) -> None:
     from ..part_timing import format_parts
     from ..part_timing import time_parts as run_parts
 
+    env_cfg.cuda_graph_step = False  # the parts are timed eagerly: a synchronisation cannot run inside a capture
     env = make_env(env_cfg)
     dev = env.device
     name = torch.cuda.get_device_name(torch.device(dev)) if dev.startswith("cuda") else "cpu"

@@ -1,0 +1,156 @@
+"""The env step through the step graph (``EnvCfg.cuda_graph_step``, loco_warp/step_graph.py), on the CPU, where
+its graphed phases run eagerly through the same state buffers and write-backs as on CUDA: the same outputs and
+state as the eager step bit for bit, copies for outputs, host-state changes in a graphed phase refused, external
+rebinding carried into the buffers, and a training run equal to the eager one."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import make_env
+
+from loco_warp.runner import make_runner
+from loco_warp.step_graph import StateTree, StepGraphError, apply_copies
+from loco_warp.train_cfg import ModelCfg, TrainCfg
+
+
+def _pair(task: str, **overrides):
+    kw = {"episode_length": 6, "sync_free_resets": True, **overrides}
+    return make_env(task, 4, **kw), make_env(task, 4, cuda_graph_step=True, **kw)
+
+
+def _actions(n: int, steps: int, num_actions: int, seed: int = 0) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return [torch.rand(n, num_actions, generator=g) * 2 - 1 for _ in range(steps)]
+
+
+def _equal_outputs(a, b) -> list[str]:
+    (oa, ra, da, ea), (ob, rb, db, eb) = a, b
+    bad = [f"obs.{k}" for k in oa.keys() if not torch.equal(oa[k], ob[k])]  # noqa: SIM118 (a TensorDict)
+    bad += [k for k, x, y in (("rewards", ra, rb), ("dones", da, db), ("time_outs", ea["time_outs"],
+                                                                         eb["time_outs"])) if not torch.equal(x, y)]
+    bad += [f"log.{k}" for k in ea["log"] if not torch.equal(torch.as_tensor(ea["log"][k]),
+                                                            torch.as_tensor(eb["log"][k]))]
+    bad += [f"episodes.{k}" for k in ea["episodes"] if not torch.equal(ea["episodes"][k], eb["episodes"][k])]
+    return bad
+
+
+def _tensors(env) -> dict[str, torch.Tensor]:
+    """Every tensor of the env's state tree, by path."""
+    out = {}
+
+    def walk(obj, path, seen):
+        if id(obj) in seen:
+            return
+        seen.add(id(obj))
+        tree = StateTree(obj)
+        for key, leaf in tree.root.children.items():
+            if isinstance(leaf, torch.Tensor):
+                out[f"{path}.{key}"] = leaf
+            elif hasattr(leaf, "obj"):
+                walk(leaf.obj, f"{path}.{key}", seen)
+    walk(env, "env", set())
+    return out
+
+
+@pytest.mark.parametrize("task", ["thin_obstacle", "dynamic_obstacle", "rugged"])
+def test_the_graph_step_is_the_eager_step(task):
+    """Random actions, 6-step episodes (resets with real masks), 20 steps: every output and every state tensor
+    equal bit for bit (dynamic_obstacle: an interval event; rugged: terrain and its curriculum)."""
+    eager, graph = _pair(task)
+    for i, act in enumerate(_actions(4, 20, eager.num_actions)):
+        bad = _equal_outputs(eager.step(act), graph.step(act.clone()))
+        assert not bad, (i, bad)
+    assert graph.step_graph.calls == 20 and graph.step_graph.tree.private
+    assert len(graph.step_graph.tree.rebound) > 20  # the slots the step rebinds got buffers of their own
+    a, b = _tensors(eager), _tensors(graph)
+    assert a.keys() == b.keys() and len(a) > 80
+    assert [k for k in a if not torch.equal(a[k], b[k])] == []
+
+
+def test_outputs_are_copies():
+    _, env = _pair("thin_obstacle")
+    outs = [env.step(act) for act in _actions(4, 4, env.num_actions)]
+    obs, rew, dones, extras = outs[2]
+    kept = obs.clone(), rew.clone(), dones.clone(), {k: v.clone() for k, v in extras["log"].items()}
+    env.step(torch.ones(4, env.num_actions))
+    assert torch.equal(obs["proprio"], kept[0]["proprio"]) and torch.equal(obs["depth"], kept[0]["depth"])
+    assert torch.equal(rew, kept[1]) and torch.equal(dones, kept[2])
+    assert all(torch.equal(extras["log"][k], v) for k, v in kept[3].items())
+    assert obs["depth"].data_ptr() != env._obs["depth"].data_ptr()
+
+
+def test_rebinding_from_outside_reaches_the_buffers():
+    """rsl-rl's random episode lengths rebind ``episode_length_buf`` between steps (``init_at_random_ep_len``)."""
+    eager, graph = _pair("thin_obstacle", episode_length=40)
+    acts = _actions(4, 8, eager.num_actions)
+    for act in acts[:4]:
+        eager.step(act)
+        graph.step(act)
+    buffer = graph.episode_length_buf
+    for env in (eager, graph):
+        env.episode_length_buf = torch.tensor([39, 38, 1, 0])
+    for i, act in enumerate(acts[4:]):
+        bad = _equal_outputs(eager.step(act), graph.step(act))
+        assert not bad, (i, bad)
+    assert graph.episode_length_buf is buffer
+
+
+def test_a_graphed_phase_that_changes_host_state_is_refused():
+    _, env = _pair("thin_obstacle")
+    for act in _actions(4, 3, env.num_actions):
+        env.step(act)
+    phase = env._phase_outcome
+
+    def counting():
+        phase()
+        env.obstacle_density += 0.5  # a replay would not do this
+
+    env._phase_outcome = counting
+    with pytest.raises(StepGraphError, match="obstacle_density changed on the host"):
+        env.step(torch.zeros(4, env.num_actions))
+
+
+def test_a_graphed_phase_that_makes_new_state_after_the_warm_up_is_refused():
+    _, env = _pair("thin_obstacle")
+    for act in _actions(4, 3, env.num_actions):
+        env.step(act)
+    phase = env._phase_finish
+
+    def adding():
+        phase()
+        env.extra_state = torch.zeros(4)
+
+    env._phase_finish = adding
+    with pytest.raises(StepGraphError, match="extra_state is new"):
+        env.step(torch.zeros(4, env.num_actions))
+
+
+def test_the_graph_step_needs_the_sync_free_step():
+    with pytest.raises(ValueError, match="sync-free"):
+        make_env("thin_walls", 2, sync_free_resets=False, cuda_graph_step=True)
+
+
+def test_copies_are_one_parallel_assignment():
+    a, b = torch.tensor([1.0, 2.0]), torch.tensor([3.0, 4.0])
+    apply_copies([(a, b), (b, a)])  # a swap
+    assert a.tolist() == [3.0, 4.0] and b.tolist() == [1.0, 2.0]
+    c = torch.arange(4.0)
+    d = torch.zeros(2)
+    apply_copies([(c[:2], c[2:]), (d, c[:2])])  # a source that is a view of a destination
+    assert c.tolist() == [2.0, 3.0, 2.0, 3.0] and d.tolist() == [0.0, 1.0]
+
+
+def test_training_through_the_graph_step_is_the_eager_training():
+    """Two iterations of the trainer from the same seed: the same losses and the same weights."""
+    cfg = lambda: TrainCfg(policy="proprio_mlp", num_steps_per_env=6,
+                           model=ModelCfg(proprio_hidden=(32,), head_hidden=(32,)))
+    results = []
+    for graph in (False, True):
+        env = make_env("thin_obstacle", 4, episode_length=10, sync_free_resets=True, cuda_graph_step=graph)
+        torch.manual_seed(0)
+        runner, _ = make_runner(env, cfg(), log_dir=None)
+        runner.learn(2, init_at_random_ep_len=True)
+        results.append({k: v.clone() for k, v in runner.alg.get_policy().state_dict().items()})
+    assert results[0].keys() == results[1].keys()
+    assert all(torch.equal(results[0][k], results[1][k]) for k in results[0])
