@@ -88,7 +88,7 @@ class LocoEnv(VecEnv):
         self.max_episode_length = int(cfg.episode_length)
         self.control_dt = cfg.sim.dt * cfg.sim.substeps
         self.sync_free_resets = (cfg.sync_free_resets if cfg.sync_free_resets is not None
-                                 else torch.device(self.device).type != "cpu")
+                                 else torch.device(self.device).type != "cpu" or cfg.cuda_graph_step)
         """Whether :meth:`step` runs the reset path at every step (``EnvCfg.sync_free_resets`` resolved)."""
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(cfg.seed)

@@ -337,6 +337,9 @@ def _check_cross(env: EnvCfg) -> None:
         raise UserError(f"env.camera.min_range must be < env.camera.max_range ({cc.max_range}), got {cc.min_range}")
     if cc.salt_max > cc.width * cc.height:
         raise UserError(f"env.camera.salt_max must be <= width * height ({cc.width * cc.height}), got {cc.salt_max}")
+    if getattr(env, "cuda_graph_step", False) and env.sync_free_resets is False:
+        raise UserError("env.cuda_graph_step needs the sync-free step: env.sync_free_resets must not be False "
+                        "(evaluate.py and play.py step synced, without the graph)")
     faults = getattr(env, "faults", None)
     if faults is not None:
         bad = [i for i in faults.overflow_envs if i >= env.num_envs]

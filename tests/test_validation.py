@@ -135,6 +135,12 @@ def test_out_of_range_values(assignment, needles):
     assert all(n in msg for n in needles), msg
 
 
+def test_the_graph_step_needs_the_sync_free_step():
+    msg = fails("env.cuda_graph_step=True", "env.sync_free_resets=False")
+    assert "env.cuda_graph_step" in msg and "sync_free_resets" in msg, msg
+    configs("env.cuda_graph_step=True")  # sync_free_resets None: sync-free off the CPU, where the graph runs
+
+
 def test_checks_run_after_every_flag_and_override():
     configs("env.faults.overflow_envs=(3,)", num_envs=4)
     msg = fails("env.faults.overflow_envs=(3,)", num_envs=2)  # --num_envs 2 makes env 3 unknown
