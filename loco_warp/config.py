@@ -440,8 +440,8 @@ class EnvCfg:
     """True: the reset path (episode log, resets of the done envs: masked, a no-op for the others) runs at every
     step, so the step never asks the host whether an episode ended; False: only at steps that end one, after that
     one host sync. None: True off the CPU (a sync stalls the GPU's queue; at 1024 envs every step ends an episode
-    anyway), False on the CPU (asking is free there) unless ``cuda_graph_step``; evaluation and play set False (they read the episode ends on
-    the host at every step anyway). docs/benchmarking.md#a-step-without-a-host-sync"""
+    anyway), False on the CPU (asking is free there) unless ``cuda_graph_step``; evaluation and play set False
+    (they read the episode ends on the host at every step anyway). docs/benchmarking.md#a-step-without-a-host-sync"""
     cuda_graph_step: bool = False
     """Replay the step's device work from CUDA graphs (:mod:`loco_warp.step_graph`: the phases without host-side
     decisions captured once, the events and curricula run as Python between them); needs the sync-free step. On the

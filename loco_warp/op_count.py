@@ -107,6 +107,55 @@ def step_op_counts(env, warmup: int = 3) -> dict:
     return out
 
 
+def graph_step_op_counts(env, warmup: int = 3) -> dict:
+    """Top-level torch ops of one step through the step graph (``EnvCfg.cuda_graph_step``; made for ``env`` here
+    if it has none), counted on the CPU, where its graphed phases run eagerly: per phase of ``env.STEP_PHASES``
+    (``graphed`` or ``eager``), and the step graph's own (the write-backs after the eager phases, the outputs'
+    copies). ``{"phases": {name: ops}, "graphed": ops, "eager": ops, "own": ops, "graph_copies": copies,
+    "launched": ops}``: on CUDA a step launches ``launched`` torch ops (eager, own) and one replay per graphed
+    phase; ``graph_copies`` are the write-backs inside the graphs (``own`` counts them here, eager)."""
+    from . import step_graph as sg
+
+    if env.step_graph is None:
+        env.step_graph = sg.StepGraph(env)
+    with torch.inference_mode():  # as the rollout steps (the env's state may hold inference tensors)
+        return _graph_step_op_counts(env, warmup)
+
+
+def _graph_step_op_counts(env, warmup: int) -> dict:
+    from . import step_graph as sg
+
+    actions = torch.zeros(env.num_envs, env.num_actions, device=env.device)
+    for _ in range(max(warmup, env.step_graph.num_warmup + 1)):
+        env.step(actions)
+    graphed = {name for name, g in env.STEP_PHASES if g}
+    saved = {name: getattr(env, f"_phase_{name}") for name, _ in env.STEP_PHASES}
+    copies = []
+    sync = sg.StateTree.sync
+
+    def counting_sync(self, *, allow_host, where):
+        out = sync(self, allow_host=allow_host, where=where)
+        if not allow_host:
+            copies.append(len(out))
+        return out
+
+    try:
+        for name, f in saved.items():
+            setattr(env, f"_phase_{name}", _ranged(f, f"phase:{name}"))
+        sg.StateTree.sync = counting_sync
+        parts, _ = _count(lambda: env.step(actions))
+    finally:
+        sg.StateTree.sync = sync
+        for name in saved:
+            delattr(env, f"_phase_{name}")
+    phases = {name: parts.get(f"phase:{name}", 0) for name in saved}
+    n_graphed = sum(v for k, v in phases.items() if k in graphed)
+    n_eager = sum(v for k, v in phases.items() if k not in graphed)
+    own = sum(parts.values()) - n_graphed - n_eager
+    return {"phases": phases, "graphed": n_graphed, "eager": n_eager, "own": own, "graph_copies": sum(copies),
+            "launched": n_eager + own - sum(copies)}
+
+
 ROLLOUT_PARTS = ("act: actor", "act: critic", "act (own)", "env.step", "process_env_step", "logger")
 """The parts of a rollout step of rsl-rl's runner that :func:`rollout_op_counts` counts apart."""
 

@@ -6,7 +6,7 @@ import torch
 from conftest import make_env
 
 from loco_warp.config import EventTerm
-from loco_warp.op_count import ROLLOUT_PARTS, format_op_counts, rollout_op_counts, step_op_counts
+from loco_warp.op_count import ROLLOUT_PARTS, format_op_counts, graph_step_op_counts, rollout_op_counts, step_op_counts
 from loco_warp.runner import make_runner
 from loco_warp.train_cfg import TrainCfg
 
@@ -52,3 +52,17 @@ def test_a_rollout_step_counts_the_policy_apart_from_the_env_and_leaves_the_runn
     assert counts["total"] == sum(counts["parts"].values())
     assert "forward" not in runner.alg.actor.__dict__  # the counting wrappers are gone
     runner.learn(1)
+
+
+def test_the_step_graph_launches_the_eager_phases_ops_only():
+    """Through the step graph a step launches its eager phases' ops and its own (write-backs, output copies); the
+    graphed phases' ops are the rest of the eager step's."""
+    env = make_env("thin_obstacle", 4, sync_free_resets=True)
+    eager = step_op_counts(env)["no_reset"]["total"]
+    counts = graph_step_op_counts(env)
+    assert set(counts["phases"]) == {name for name, _ in env.STEP_PHASES}
+    graphed = {name for name, g in env.STEP_PHASES if g}
+    assert counts["graphed"] == sum(v for k, v in counts["phases"].items() if k in graphed)
+    assert abs(counts["graphed"] + counts["eager"] - eager) <= 2  # the same step, phase by phase
+    assert counts["phases"]["reset_events"] > 0 and counts["graph_copies"] > 0
+    assert counts["launched"] == counts["eager"] + counts["own"] - counts["graph_copies"] < eager / 2

@@ -169,7 +169,7 @@ def count_ops(env_cfg, train_cfg) -> None:
     """``--count_ops``: the torch ops of one env step without and with a reset, by part, and of one rollout step of
     the training loop (the policy's act, the env step, the storage and the logger; loco_warp/op_count.py), as
     tables and one JSON line."""
-    from ..op_count import format_op_counts, rollout_op_counts, step_op_counts
+    from ..op_count import format_op_counts, graph_step_op_counts, rollout_op_counts, step_op_counts
 
     env_cfg.cuda_graph_step = False  # the ops the eager step launches (a replayed graph launches none)
     env = make_env(env_cfg)
@@ -184,8 +184,17 @@ def count_ops(env_cfg, train_cfg) -> None:
         print(f"{part:<28} {ops:>9}")
     print(f"{'total':<28} {rollout['total']:>9}")
     print(f"{'host-to-device copies':<28} {rollout['host_copies']:>9}")
+    graph = None
+    if env.sync_free_resets:  # the step graph needs the sync-free step
+        graph = graph_step_op_counts(env)
+        print("\nthe step through the step graph (env.cuda_graph_step) | top-level torch ops by phase")
+        for name, graphed in env.STEP_PHASES:
+            print(f"{name + (' (graphed)' if graphed else ' (eager)'):<28} {graph['phases'][name]:>9}")
+        print(f"{'step graph (own)':<28} {graph['own']:>9}")
+        print(f"launched a step on CUDA: {graph['launched']} torch ops and {sum(g for _, g in env.STEP_PHASES)} "
+              f"graph replays ({graph['graphed'] + graph['graph_copies']} ops captured, write-backs included)")
     print(json.dumps({"task": env_cfg.task, "num_envs": env.num_envs, "device": env.device, "op_counts": counts,
-                      "policy": train_cfg.policy, "rollout_op_counts": rollout}))
+                      "policy": train_cfg.policy, "rollout_op_counts": rollout, "graph_step_op_counts": graph}))
 
 
 def time_parts(env_cfg, train_cfg, args) -> None:
