@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 
 import torch
 import warp as wp
@@ -378,6 +379,8 @@ class StepGraph:
         self.tree: StateTree | None = None
         self._warp_graphs: list = []  # Warp's records of the captures: keep the modules they launch loaded
         self._key = None
+        self.failed: str | None = None
+        """Why a capture failed (then the step runs eagerly through the same buffers), or None."""
         self._last_obs = None
         self._pool = None
         self._stream = None
@@ -404,13 +407,14 @@ class StepGraph:
                 if not graphed:
                     if fn() is not False:
                         self._sync_eager(f"phase '{name}'")
-                elif warm or not self.cuda:
+                elif warm or not self.cuda or self.failed:
                     fn()
                     apply_copies(self.tree.sync(allow_host=False, where=f"phase '{name}'"))
-                else:
-                    if name not in self.graphs:
-                        self._capture(name, fn)
+                elif name in self.graphs or self._capture(name, fn):
                     self.graphs[name].replay()
+                else:  # the capture failed: this phase and every later step eagerly, through the same buffers
+                    fn()
+                    apply_copies(self.tree.sync(allow_host=False, where=f"phase '{name}'"))
             self.calls += 1
             if self.calls == self.num_warmup:
                 self.tree.privatize()
@@ -460,9 +464,11 @@ class StepGraph:
             torch.cuda.synchronize()  # a replay may still run
         self.graphs, self._warp_graphs = {}, []
 
-    def _capture(self, name: str, fn) -> None:
+    def _capture(self, name: str, fn) -> bool:
         """Capture phase ``name`` (``fn``) with its write-backs on a side stream (torch.cuda.graphs' recipe; the
-        warm-up steps ran it eagerly), its Warp launches on the same stream."""
+        warm-up steps ran it eagerly), its Warp launches on the same stream. A capture that fails for another
+        reason than :class:`StepGraphError` (e.g. an op that reads the device back) prints a one-line warning,
+        binds the state back (nothing ran) and sets :attr:`failed`: False, and the step runs eagerly from then on."""
         env = self.env
         device = torch.device(env.device)
         with torch.cuda.device(device):
@@ -482,8 +488,14 @@ class StepGraph:
             except StepGraphError:
                 raise
             except Exception as e:
-                raise StepGraphError(f"env.cuda_graph_step: capturing the step's phase '{name}' failed "
-                                     f"({type(e).__name__}: {e}); train with env.cuda_graph_step=False") from e
+                first = str(e).splitlines()[0] if str(e) else ""
+                self.failed = f"capturing phase '{name}': {type(e).__name__}: {first}"
+                print(f"warning: env.cuda_graph_step: {self.failed}; the step runs eagerly (through the same "
+                      f"buffers) from now on", file=sys.stderr)
+                self.tree.sync(allow_host=True, where=f"phase '{name}' (failed capture)")  # bind back, no copies
+                self._drop_graphs()
+                return False
             torch.cuda.current_stream(device).wait_stream(stream)
         self.graphs[name] = graph
         self._warp_graphs.append(warp.graph)
+        return True

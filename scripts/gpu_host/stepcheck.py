@@ -90,7 +90,11 @@ def main(argv: list[str] | None = None) -> int:
                 done_mismatch += 1
     g_max = max(worst["graph"].values())
     e_max = max(worst["eager2"].values())
-    ok = bitwise or (g_max <= max(10 * e_max, 1e-5) and done_mismatch == 0)
+    sg = envs["graph"].step_graph
+    captured = not args.device.startswith("cuda") or (sg.failed is None and len(sg.graphs) == 4)
+    ok = captured and (bitwise or (g_max <= max(10 * e_max, 1e-5) and done_mismatch == 0))
+    if not captured:
+        print(f"FAIL: not captured ({sg.failed or sorted(sg.graphs)})")
     print(f"check: {args.task}, {args.check_envs} envs, {args.steps} steps, episodes of {args.episode_length}; "
           f"graph captures {envs['graph'].step_graph.captures}, graphs {sorted(envs['graph'].step_graph.graphs)}")
     for k in worst["graph"]:
@@ -100,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
           f"dones differing where the eager ones agree: {done_mismatch} steps")
     result = {"task": args.task, "check_envs": args.check_envs, "steps": args.steps, "bitwise": bitwise, "ok": ok,
               "graph_max": g_max, "eager_max": e_max, "done_mismatch_steps": done_mismatch,
-              "captures": envs["graph"].step_graph.captures}
+              "captures": envs["graph"].step_graph.captures,
+              "failed": envs["graph"].step_graph.failed}
     del envs
     if args.device.startswith("cuda"):
         torch.cuda.empty_cache()
