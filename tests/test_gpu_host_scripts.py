@@ -166,3 +166,29 @@ def test_rendertime_checks_every_variant_on_the_cpu():
     assert list(rows) == ["pixel_unbounded", "pixel", "view", "tiled_block128"]
     assert all(v["ok"] for v in rows.values()) and rows["tiled_block128"]["block_dim"] == 128
     assert rows["pixel_unbounded"]["ray_range"] == 1000.0 and rows["view"]["ray_range"] < 15.0
+
+
+def test_stepcheck_passes_the_graph_step_on_the_cpu():
+    """stepcheck.py: the step graph's env against two eager ones (bit for bit on the CPU), then both timed."""
+    import json
+    import sys
+
+    from conftest import ROOT
+
+    r = subprocess.run([sys.executable, "scripts/gpu_host/stepcheck.py", "--device", "cpu", "--check_envs", "2",
+                        "--steps", "8", "--episode_length", "4", "--num_envs", "2", "--time_steps", "1"],
+                       capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "PASS (bit for bit)" in r.stdout
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["ok"] and out["bitwise"] and out["graph_max"] == 0.0 and out["ms_graph"] > 0
+
+
+def test_physprofile_refuses_the_cpu():
+    import sys
+
+    from conftest import ROOT
+
+    r = subprocess.run([sys.executable, "scripts/gpu_host/physprofile.py", "--device", "cpu"],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and "CUDA" in r.stderr
