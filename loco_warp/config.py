@@ -442,10 +442,12 @@ class EnvCfg:
     one host sync. None: True off the CPU (a sync stalls the GPU's queue; at 1024 envs every step ends an episode
     anyway), False on the CPU (asking is free there) unless ``cuda_graph_step``; evaluation and play set False
     (they read the episode ends on the host at every step anyway). docs/benchmarking.md#a-step-without-a-host-sync"""
-    cuda_graph_step: bool = False
+    cuda_graph_step: bool | None = None
     """Replay the step's device work from CUDA graphs (:mod:`loco_warp.step_graph`: the phases without host-side
-    decisions captured once, the events and curricula run as Python between them); needs the sync-free step. On the
-    CPU the same phases run eagerly through the same buffers. docs/benchmarking.md#the-env-step-as-cuda-graphs"""
+    decisions captured once, the events and curricula run as Python between them); needs the sync-free step. None:
+    on for a CUDA device whose step is sync-free (training; evaluation and play step synced, without it), off on
+    the CPU, where True runs the same phases eagerly through the same buffers, with nothing to gain. On because
+    it takes the env step from 11.4 to 7.5 ms at 1024 envs (docs/benchmarking.md#the-env-step-as-cuda-graphs)."""
     faults: FaultCfg = field(default_factory=FaultCfg)
     """Fault injection for robustness tests (off by default)."""
 

@@ -88,7 +88,7 @@ class LocoEnv(VecEnv):
         self.max_episode_length = int(cfg.episode_length)
         self.control_dt = cfg.sim.dt * cfg.sim.substeps
         self.sync_free_resets = (cfg.sync_free_resets if cfg.sync_free_resets is not None
-                                 else torch.device(self.device).type != "cpu" or cfg.cuda_graph_step)
+                                 else torch.device(self.device).type != "cpu" or bool(cfg.cuda_graph_step))
         """Whether :meth:`step` runs the reset path at every step (``EnvCfg.sync_free_resets`` resolved)."""
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(cfg.seed)
@@ -171,7 +171,10 @@ class LocoEnv(VecEnv):
         """The step through CUDA graphs (``EnvCfg.cuda_graph_step``, :class:`~loco_warp.step_graph.StepGraph`), or
         None: the eager step."""
         self.restart_all_episodes()
-        if cfg.cuda_graph_step:
+        graph = cfg.cuda_graph_step
+        if graph is None:  # the default: on for a sync-free step on CUDA
+            graph = torch.device(self.device).type == "cuda" and self.sync_free_resets
+        if graph:
             self.step_graph = StepGraph(self)
 
     def restart_all_episodes(self) -> None:
