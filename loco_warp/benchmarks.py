@@ -62,9 +62,10 @@ reverse lever, Warp's tile reduction); ``eager_act``: rsl-rl's eager act step in
 (the reverse lever on CUDA); ``graph_act``: the act step through the graph's buffers on any device (on the CPU the same
 step runs eagerly through them, with nothing to gain); ``sim_eager``: the physics substeps launched eagerly instead of
 replayed as a captured graph (the reverse lever); ``synced_resets``: the env step's reset path only after a host sync
-that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``graph_step``, ``eager_step``: the
-env step's graphed phases replayed from CUDA graphs, or not (``EnvCfg.cuda_graph_step``,
-docs/benchmarking.md#the-env-step-as-cuda-graphs); ``solver5``: MuJoCo's solver capped
+that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``eager_step``: the env step
+launched op by op instead of replayed from its CUDA graphs (``EnvCfg.cuda_graph_step``, the reverse lever on CUDA,
+docs/benchmarking.md#the-env-step-as-cuda-graphs); ``graph_step``: the step through the graphs' buffers on any
+device; ``solver5``: MuJoCo's solver capped
 at 5 Newton and 5 line-search iterations instead of 10 (on CUDA it stops early where every world has converged), for
 where the physics substeps are latency-bound (docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the
 contacts' accuracy, so a faster row is a candidate for a learning curve, not a default; ``dt10``: ``thin_obstacle``'s 40

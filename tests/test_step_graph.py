@@ -154,3 +154,16 @@ def test_training_through_the_graph_step_is_the_eager_training():
         results.append({k: v.clone() for k, v in runner.alg.get_policy().state_dict().items()})
     assert results[0].keys() == results[1].keys()
     assert all(torch.equal(results[0][k], results[1][k]) for k in results[0])
+
+
+def test_the_default_is_on_for_a_sync_free_cuda_step_only():
+    from types import SimpleNamespace
+
+    from loco_warp.runner import build_configs
+
+    assert make_env("thin_walls", 2).step_graph is None  # the CPU: off
+    args = SimpleNamespace(task="thin_obstacle", set=[])
+    assert build_configs(args)[1].cuda_graph_step is None  # training: the device decides
+    assert build_configs(args, play=True)[1].cuda_graph_step is False  # evaluate.py, play.py step synced
+    env = make_env("thin_walls", 2, cuda_graph_step=True)  # asked for on the CPU: the sync-free step, eagerly
+    assert env.sync_free_resets and env.step_graph is not None and not env.step_graph.cuda
