@@ -167,3 +167,18 @@ def test_the_default_is_on_for_a_sync_free_cuda_step_only():
     assert build_configs(args, play=True)[1].cuda_graph_step is False  # evaluate.py, play.py step synced
     env = make_env("thin_walls", 2, cuda_graph_step=True)  # asked for on the CPU: the sync-free step, eagerly
     assert env.sync_free_resets and env.step_graph is not None and not env.step_graph.cuda
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_the_graph_step_on_cuda_matches_the_eager_step():
+    """On CUDA the four phases are captured, and the graph env stays within what two eager envs differ by (the GPU's
+    physics is not bit-reproducible run to run): the same dones, rewards and proprioception within 1e-3."""
+    envs = [make_env("thin_obstacle", 16, episode_length=6, device="cuda", cuda_graph_step=graph)
+            for graph in (False, True)]
+    with torch.inference_mode():
+        for act in _actions(16, 20, envs[0].num_actions):
+            (oa, ra, da, _), (ob, rb, db, _) = (env.step(act.cuda()) for env in envs)
+            assert torch.equal(da, db)
+            assert torch.allclose(ra, rb, atol=1e-3) and torch.allclose(oa["proprio"], ob["proprio"], atol=1e-3)
+    sg = envs[1].step_graph
+    assert sg.failed is None and sorted(sg.graphs) == sorted(name for name, g in envs[1].STEP_PHASES if g)
