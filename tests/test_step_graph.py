@@ -96,33 +96,30 @@ def test_rebinding_from_outside_reaches_the_buffers():
     assert graph.episode_length_buf is buffer
 
 
-def test_a_graphed_phase_that_changes_host_state_is_refused():
+def _more_density(env):
+    env.obstacle_density += 0.5  # a replay would not do this
+
+
+def _new_state(env):
+    env.extra_state = torch.zeros(4)
+
+
+@pytest.mark.parametrize(("phase", "breach", "message"), [
+    ("outcome", _more_density, "obstacle_density changed on the host"),
+    ("finish", _new_state, "extra_state is new"),
+])
+def test_a_graphed_phase_that_breaks_the_contract_after_the_warm_up_is_refused(phase, breach, message):
     _, env = _pair("thin_obstacle")
     for act in _actions(4, 3, env.num_actions):
         env.step(act)
-    phase = env._phase_outcome
+    run = getattr(env, f"_phase_{phase}")
 
-    def counting():
-        phase()
-        env.obstacle_density += 0.5  # a replay would not do this
+    def breaking():
+        run()
+        breach(env)
 
-    env._phase_outcome = counting
-    with pytest.raises(StepGraphError, match="obstacle_density changed on the host"):
-        env.step(torch.zeros(4, env.num_actions))
-
-
-def test_a_graphed_phase_that_makes_new_state_after_the_warm_up_is_refused():
-    _, env = _pair("thin_obstacle")
-    for act in _actions(4, 3, env.num_actions):
-        env.step(act)
-    phase = env._phase_finish
-
-    def adding():
-        phase()
-        env.extra_state = torch.zeros(4)
-
-    env._phase_finish = adding
-    with pytest.raises(StepGraphError, match="extra_state is new"):
+    setattr(env, f"_phase_{phase}", breaking)
+    with pytest.raises(StepGraphError, match=message):
         env.step(torch.zeros(4, env.num_actions))
 
 
