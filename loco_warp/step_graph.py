@@ -48,6 +48,8 @@ from .models.scan import WarpCapture
 
 STEP_COUNTERS = ("common_step_counter", "last_inertial_step")
 """Host values of the env that change from step to step without recapturing: only eager phases read them."""
+RECAPTURE_WARNING = 3
+"""Captures after which every further one prints the host values that caused it."""
 HOST_TYPES = (bool, int, float, str, type(None), torch.Size)
 """Types of the host values a :class:`StateTree` compares (and tuples of them)."""
 _OWN_PACKAGES = ("loco_warp", "tasks", "robots")
@@ -399,9 +401,7 @@ class StepGraph:
             if self.cuda and not warm:
                 key = self._host_key()
                 if key != self._key:
-                    self._drop_graphs()
-                    self._key = key
-                    self.captures += 1
+                    self._recapture(key)
             for name, graphed in env.STEP_PHASES:
                 fn = getattr(env, f"_phase_{name}")
                 if not graphed:
@@ -419,6 +419,18 @@ class StepGraph:
             if self.calls == self.num_warmup:
                 self.tree.privatize()
             return self._outputs()
+
+    def _recapture(self, key: tuple) -> None:
+        """New host values: drop the graphs (the next phases capture anew). Past a few recaptures it names the
+        values that changed (a host value that changes at every step recaptures at every step: add it to
+        :data:`STEP_COUNTERS` if no graphed phase reads it)."""
+        if self.captures >= RECAPTURE_WARNING and self._key is not None:
+            changed = sorted(k for k, v in set(key) ^ set(self._key))
+            print(f"warning: env.cuda_graph_step: capture {self.captures + 1}: the env's host values "
+                  f"{', '.join(dict.fromkeys(changed))} changed since the last one", file=sys.stderr)
+        self._drop_graphs()
+        self._key = key
+        self.captures += 1
 
     def _sync_eager(self, where: str) -> None:
         tree = self.tree
