@@ -158,7 +158,8 @@ class StateTree:
         """Whether :meth:`privatize` ran: a rebound tensor slot is then copied into the tree's tensor; before, the
         tree takes the new tensor (and marks it rebound)."""
         self.rebound: dict[int, torch.Tensor] = {}
-        """The tree's tensors whose slot was rebound at some :meth:`sync`, by ``id``."""
+        """After :meth:`privatize`: the private buffers, by ``id``."""
+        self._rebound_slots: set[tuple[int, object]] = set()  # (id(node), key) of the slots rebound in the warm-up
 
     def _leaf(self, value, seen: dict):
         """What the tree keeps of ``value``: a tensor or host value as it is, a container as a node, a tuple as a
@@ -218,7 +219,11 @@ class StateTree:
         for key, value in items.items():
             sub = f"{path}.{key}"
             if key in node.children:
-                leaf = self._sync_leaf(node.children[key], value, copies, allow_host, where, sub, done)
+                old = node.children[key]
+                leaf = self._sync_leaf(old, value, copies, allow_host, where, sub, done)
+                if not self.private and (isinstance(leaf, torch.Tensor) and leaf is not old
+                                         or isinstance(leaf, _Tuple) and not _same_items(value, self._bound(old))):
+                    self._rebound_slots.add((id(node), key))
             else:
                 leaf = self._leaf(value, {})
                 if leaf is _UNTRACKED:
@@ -241,8 +246,7 @@ class StateTree:
                 if allow_host:
                     return self._leaf(value, {})
                 raise StepGraphError(f"{where}: {path} is no longer a tensor ({type(value).__name__})")
-            if not self.private:  # the warm-up: the tree follows the code, the slot is marked rebound
-                self.rebound[id(value)] = value
+            if not self.private:  # the warm-up: the tree follows the code (the caller marks the slot rebound)
                 return value
             if value.shape != leaf.shape or value.dtype != leaf.dtype or value.device != leaf.device:
                 raise StepGraphError(f"{where}: {path} changed from {leaf.dtype} {tuple(leaf.shape)} to "
@@ -303,12 +307,13 @@ class StateTree:
 
     # --- private buffers ---------------------------------------------------------------------------
     def privatize(self) -> int:
-        """Give every tensor whose slot was rebound a buffer of its own (slots that held the same tensor share
-        one) and bind it; from then on :meth:`sync` copies into them. Returns how many buffers were made."""
+        """Give the tensor of every slot that was rebound in the warm-up a buffer of its own and bind it (rebound
+        slots that held the same tensor share one; a slot never rebound keeps its tensor, even where a rebound one
+        held it too, e.g. a constant); from then on :meth:`sync` copies into them. Returns how many were made."""
         made: dict[int, torch.Tensor] = {}
 
         def private(leaf):
-            if isinstance(leaf, torch.Tensor) and id(leaf) in self.rebound:
+            if isinstance(leaf, torch.Tensor):
                 if id(leaf) not in made:
                     with torch.inference_mode(False):
                         made[id(leaf)] = leaf.detach().clone(memory_format=torch.contiguous_format)
@@ -319,11 +324,12 @@ class StateTree:
 
         for node in self.nodes():
             for key, leaf in node.children.items():
-                node.children[key] = private(leaf)
-                if not isinstance(leaf, _Node):
+                if (id(node), key) in self._rebound_slots and not isinstance(leaf, _Node):
+                    node.children[key] = private(leaf)
                     _set(node.obj, key, self._bound(node.children[key]))
         self.private = True
         self.rebound = {id(t): t for t in made.values()}
+        self._rebound_slots = set()
         return len(made)
 
     def nodes(self) -> list[_Node]:

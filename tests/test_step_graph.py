@@ -179,3 +179,19 @@ def test_the_graph_step_on_cuda_matches_the_eager_step():
             assert torch.allclose(ra, rb, atol=1e-3) and torch.allclose(oa["proprio"], ob["proprio"], atol=1e-3)
     sg = envs[1].step_graph
     assert sg.failed is None and sorted(sg.graphs) == sorted(name for name, g in envs[1].STEP_PHASES if g)
+
+
+def test_a_constant_shared_with_a_rebound_slot_stays_constant():
+    """A slot rebound in the warm-up gets a buffer of its own, also where it held (or was bound to) a tensor another
+    slot keeps, such as the env's all-False mask: copies into it never reach that tensor."""
+    const = torch.zeros(3)
+    state = {"const": const, "x": const, "y": torch.ones(3)}
+    tree = StateTree(state)
+    state["x"], state["y"] = torch.ones(3), const  # the warm-up: x leaves the constant, y takes it
+    apply_copies(tree.sync(allow_host=False, where="warm-up"))
+    assert tree.privatize() == 2
+    assert state["const"] is const and state["x"] is not const and state["y"] is not const
+    state["x"], state["y"] = torch.full((3,), 2.0), torch.full((3,), 3.0)
+    apply_copies(tree.sync(allow_host=False, where="step"))
+    assert const.tolist() == [0.0, 0.0, 0.0]
+    assert state["x"].tolist() == [2.0] * 3 and state["y"].tolist() == [3.0] * 3
