@@ -284,7 +284,7 @@ class StateTree:
         captured before it could read it)."""
         copies: list = []
         done: set = set()
-        for node in self._flat():
+        for node in self.nodes():
             if id(node) in done:
                 continue
             obj = node.obj
@@ -301,9 +301,6 @@ class StateTree:
                     self._sync_node(node, obj, copies, allow_host, where, "env", done)
                     break
         return copies
-
-    def _flat(self) -> list[_Node]:
-        return self.nodes()
 
     # --- private buffers ---------------------------------------------------------------------------
     def privatize(self) -> int:

@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     g_max = max(worst["graph"].values())
     e_max = max(worst["eager2"].values())
     sg = envs["graph"].step_graph
-    captured = not args.device.startswith("cuda") or (sg.failed is None and len(sg.graphs) == 4)
+    graphed = sorted(name for name, g in envs["graph"].STEP_PHASES if g)
+    captured = not args.device.startswith("cuda") or (sg.failed is None and sorted(sg.graphs) == graphed)
     ok = captured and (bitwise or (g_max <= max(10 * e_max, 1e-5) and done_mismatch == 0))
     if not captured:
         print(f"FAIL: not captured ({sg.failed or sorted(sg.graphs)})")
