@@ -36,6 +36,7 @@ LEVERS: dict[str, tuple[str, ...]] = {
     "synced_resets": ("env.sync_free_resets=False",),
     "graph_step": ("env.cuda_graph_step=True",),
     "eager_step": ("env.cuda_graph_step=False",),
+    "compile_step": ("env.compile_step=True",),
     "solver5": ("env.sim.iterations=5", "env.sim.ls_iterations=5"),
     "dt10": ("env.sim.dt=0.01", "env.sim.substeps=4", "env.obstacles.contact_timeconst=0.02"),
     "tile": ("train.model.scan.experimental.reduce=tile",),

@@ -448,6 +448,12 @@ class EnvCfg:
     on for a CUDA device whose step is sync-free (training; evaluation and play step synced, without it), off on
     the CPU, where True runs the same phases eagerly through the same buffers, with nothing to gain. On because
     it takes the env step from 11.4 to 7.5 ms at 1024 envs (docs/benchmarking.md#the-env-step-as-cuda-graphs)."""
+    compile_step: bool = False
+    """``torch.compile`` the step's graphed phases (:attr:`~loco_warp.env.LocoEnv.STEP_PHASES`: outcome and episode
+    log, the done envs' state, their bookkeeping and the observations) before they run or are captured: Inductor
+    fuses their small torch ops into fewer kernels; Warp's launches (physics, render, resets) run eagerly between
+    the compiled pieces. Same results to float rounding (the order of fused additions). Off: the compile costs
+    time at the start, and its gain is measured per card (docs/benchmarking.md#the-steps-torch-work-compiled)."""
     faults: FaultCfg = field(default_factory=FaultCfg)
     """Fault injection for robustness tests (off by default)."""
 

@@ -170,6 +170,10 @@ class LocoEnv(VecEnv):
         self.step_graph = None
         """The step through CUDA graphs (``EnvCfg.cuda_graph_step``, :class:`~loco_warp.step_graph.StepGraph`), or
         None: the eager step."""
+        if cfg.compile_step:  # instance attributes shadow the methods: the step, its graph and the synced path
+            for name, graphed in self.STEP_PHASES:
+                if graphed and name != "act":  # act: the physics' Warp launches and 9 torch ops
+                    setattr(self, f"_phase_{name}", torch.compile(getattr(self, f"_phase_{name}")))
         self.restart_all_episodes()
         graph = cfg.cuda_graph_step
         if graph is None:  # the default: on for a sync-free step on CUDA
