@@ -66,7 +66,8 @@ replayed as a captured graph (the reverse lever); ``synced_resets``: the env ste
 that asks whether an episode ended (the CPU's way; the reverse lever off the CPU); ``eager_step``: the env step
 launched op by op instead of replayed from its CUDA graphs (``EnvCfg.cuda_graph_step``, the reverse lever on CUDA,
 docs/benchmarking.md#the-env-step-as-cuda-graphs); ``graph_step``: the step through the graphs' buffers on any
-device; ``solver5``: MuJoCo's solver capped
+device; ``compile_step``: the step's graphed phases under ``torch.compile`` (``EnvCfg.compile_step``,
+docs/benchmarking.md#the-steps-torch-work-compiled); ``solver5``: MuJoCo's solver capped
 at 5 Newton and 5 line-search iterations instead of 10 (on CUDA it stops early where every world has converged), for
 where the physics substeps are latency-bound (docs/benchmarking.md#on-an-h100-the-targets-measured); it changes the
 contacts' accuracy, so a faster row is a candidate for a learning curve, not a default; ``dt10``: ``thin_obstacle``'s 40

@@ -2,6 +2,7 @@
 timed.
 
     python scripts/gpu_host/stepcheck.py [--task thin_obstacle] [--check_envs 256] [--steps 40] [--num_envs 1024]
+                                         [--compile]
 
 Run from the repository root with it on PYTHONPATH (scripts/gpu_host/env.sh sets it). The check builds three
 envs of ``--check_envs`` with the same config and seed, episodes of ``--episode_length`` steps (every env resets
@@ -11,7 +12,8 @@ device's own run-to-run spread, and one through the step graph. All three take t
 dones, time-outs and the episode log's means of the graph env and of the second eager env with the first's.
 PASS when the graph env matches the first eager env bit for bit, or, where the two eager envs already differ,
 when its largest difference is no larger than theirs (times 10, at least 1e-5) and its dones are theirs at
-every step where theirs agree.
+every step where theirs agree. ``--compile``: the graph env's graphed phases also under ``torch.compile``
+(``env.compile_step``), in the check and in the timing.
 
 Then the timing: one eager and one graph env of ``--num_envs``, zero actions, ``--time_steps`` steps each way,
 alternating over three rounds, ``torch.cuda.synchronize`` around each round; the median round's ms per step.
@@ -29,14 +31,15 @@ import time
 import torch
 
 
-def build(task: str, n: int, device: str, graph: bool, episode_length: int | None, seed: int = 0):
+def build(task: str, n: int, device: str, graph: bool, episode_length: int | None, seed: int = 0,
+          compile_step: bool = False):
     import robots
     from loco_warp.env import LocoEnv
     from loco_warp.registry import get_task
 
     cfg = get_task(task).make_env_cfg()
     cfg.num_envs, cfg.device, cfg.seed = n, device, seed
-    cfg.sync_free_resets, cfg.cuda_graph_step = True, graph
+    cfg.sync_free_resets, cfg.cuda_graph_step, cfg.compile_step = True, graph, compile_step
     if episode_length is not None:
         cfg.episode_length = episode_length
     return LocoEnv(cfg, robots.get_robot(cfg.robot))
@@ -67,9 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--num_envs", type=int, default=1024, help="envs of the timing (0: no timing)")
     ap.add_argument("--time_steps", type=int, default=48)
     ap.add_argument("--device", default="cuda")
+    ap.add_argument("--compile", action="store_true", help="the graph env's phases under torch.compile too")
     args = ap.parse_args(argv)
 
-    envs = {name: build(args.task, args.check_envs, args.device, name == "graph", args.episode_length)
+    envs = {name: build(args.task, args.check_envs, args.device, name == "graph", args.episode_length,
+                        compile_step=args.compile and name == "graph")
             for name in ("eager", "eager2", "graph")}
     gen = torch.Generator().manual_seed(0)
     worst = {"eager2": {}, "graph": {}}
@@ -103,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     verdict = "PASS (bit for bit)" if bitwise else ("PASS (within the eager spread)" if ok else "FAIL")
     print(f"{verdict}: largest difference graph {g_max:.3g}, eager run-to-run {e_max:.3g}, "
           f"dones differing where the eager ones agree: {done_mismatch} steps")
-    result = {"task": args.task, "check_envs": args.check_envs, "steps": args.steps, "bitwise": bitwise, "ok": ok,
+    result = {"task": args.task, "compile": args.compile, "check_envs": args.check_envs, "steps": args.steps,
+              "bitwise": bitwise, "ok": ok,
               "graph_max": g_max, "eager_max": e_max, "done_mismatch_steps": done_mismatch,
               "captures": envs["graph"].step_graph.captures,
               "failed": envs["graph"].step_graph.failed}
@@ -112,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.cuda.empty_cache()
 
     if args.num_envs > 0:
-        pair = {name: build(args.task, args.num_envs, args.device, name == "graph", None)
+        pair = {name: build(args.task, args.num_envs, args.device, name == "graph", None,
+                            compile_step=args.compile and name == "graph")
                 for name in ("eager", "graph")}
         zero = torch.zeros(args.num_envs, pair["eager"].num_actions, device=args.device)
         times: dict[str, list[float]] = {name: [] for name in pair}
