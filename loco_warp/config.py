@@ -452,8 +452,9 @@ class EnvCfg:
     """``torch.compile`` the step's graphed phases (:attr:`~loco_warp.env.LocoEnv.STEP_PHASES`: outcome and episode
     log, the done envs' state, their bookkeeping and the observations) before they run or are captured: Inductor
     fuses their small torch ops into fewer kernels; Warp's launches (physics, render, resets) run eagerly between
-    the compiled pieces. Same results to float rounding (the order of fused additions). Off: the compile costs
-    time at the start, and its gain is measured per card (docs/benchmarking.md#the-steps-torch-work-compiled)."""
+    the compiled pieces. Same results to float rounding (the order of fused additions); static shapes (an env of
+    another size recompiles). Off: its first step compiles for about a minute on a GPU, a quarter of a five-minute
+    training, for a few percent of the iteration (docs/benchmarking.md#the-steps-torch-work-compiled)."""
     faults: FaultCfg = field(default_factory=FaultCfg)
     """Fault injection for robustness tests (off by default)."""
 

@@ -173,7 +173,7 @@ class LocoEnv(VecEnv):
         if cfg.compile_step:  # instance attributes shadow the methods: the step, its graph and the synced path
             for name, graphed in self.STEP_PHASES:
                 if graphed and name != "act":  # act: the physics' Warp launches and 9 torch ops
-                    setattr(self, f"_phase_{name}", torch.compile(getattr(self, f"_phase_{name}")))
+                    setattr(self, f"_phase_{name}", torch.compile(getattr(self, f"_phase_{name}"), dynamic=False))
         self.restart_all_episodes()
         graph = cfg.cuda_graph_step
         if graph is None:  # the default: on for a sync-free step on CUDA

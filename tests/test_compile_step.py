@@ -33,3 +33,21 @@ def test_the_compiled_step_is_the_plain_step():
             assert torch.allclose(x, y, rtol=1e-4, atol=1e-5, equal_nan=True), path
         else:
             assert torch.equal(x, y), path
+
+
+def test_a_second_compiled_env_of_another_size_steps():
+    """Two compiled envs of different sizes in one process (a benchmark's levers, evaluation over tasks): the
+    second recompiles the phases for its own shapes (static shapes: a dynamic-shape recompile of the phases fails
+    in Inductor on the Warp-backed tensors) and steps like a plain env of its size."""
+    kw = {"episode_length": 6, "sync_free_resets": True, "cuda_graph_step": True}
+    torch._dynamo.reset()
+    first = make_env("thin_obstacle", 4, compile_step=True, **kw)
+    for a in _actions(4, 3, first.num_actions):
+        first.step(a)
+    plain = make_env("thin_obstacle", 6, **kw)
+    second = make_env("thin_obstacle", 6, compile_step=True, **kw)
+    for a in _actions(6, 8, plain.num_actions):
+        (op, rp, dp, _), (oc, rc, dc, _) = plain.step(a), second.step(a)
+        assert torch.equal(dp, dc)
+        assert torch.allclose(rp, rc, rtol=1e-5, atol=1e-6)
+        assert torch.allclose(op["proprio"], oc["proprio"], rtol=1e-5, atol=1e-5)
